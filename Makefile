@@ -1,0 +1,30 @@
+# adaptive_reach: every target sets itself up on first use (venv with ROS 2 Jazzy wheels + colcon build).
+SHELL := /bin/bash
+ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
+RUN := cd $(ROOT) && source scripts/env.sh && source scripts/loopback.sh &&
+
+.PHONY: setup demo test test-fast bench clean distclean shell
+
+setup:
+	@bash $(ROOT)/scripts/setup_env.sh
+
+demo: setup
+	@$(RUN) adaptive-reach demo
+
+test: setup
+	@$(RUN) python -m pytest -q test
+
+test-fast: setup
+	@$(RUN) python -m pytest -q -m "not slow" test
+
+bench: setup
+	@$(RUN) for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done
+
+shell: setup
+	@echo "Run: source scripts/env.sh   (add: source scripts/loopback.sh to keep DDS on loopback)"
+
+clean:
+	rm -rf build log install
+
+distclean: clean
+	rm -rf .venv

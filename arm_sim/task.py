@@ -1,0 +1,246 @@
+"""The reaching task: goal set, cost, target sets and batched episode rollouts.
+
+Notation: k indexes control steps (period dt_c = params.dt_control), u_k (B, 6) the applied command
+(clipped to [0, 1]), s_{k+1} the state after the control period.  Per-step cost
+    c_k = alpha |u_k|^2 dt_c - beta 1[s_{k+1} in G],   J = sum_k gamma^k c_k,   gamma = exp(-dt_c / tau)
+with the goal set G = {|p - p*| <= goal_radius and |dp/dt| <= goal_speed}.  The episode ends on the first
+entry into G (the reward is paid once) or after params.max_steps control steps.  Lower J is better.
+Effort is the undiscounted sum_k |u_k|^2 dt_c; duration is (steps taken) * dt_c.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from .params import ArmParams
+from .plant import (PlantState, control_step, hand_position, hand_velocity, inverse_kinematics,
+                    reachable, start_state)
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+TARGET_FILE = DATA_DIR / "target_sets.json"
+LEARNING_SEED = 20110712   # the seed of the shipped learning set L
+LEARNING_MEAN = (0.0, 0.44)
+LEARNING_STD = 0.05
+TARGET_A = (0.20, 0.50)
+TARGET_B = (-0.30, 0.50)
+
+#: A batched policy: (state, target (B, 2), rows (B,) episode indices, step k) -> commands (B, 6).
+Policy = Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray]
+
+
+def in_goal(p: ArmParams, state: PlantState, target: np.ndarray) -> np.ndarray:
+    """True (B,) where the hand is within goal_radius of target (B, 2) and slower than goal_speed."""
+    pos = hand_position(p, state.q)
+    vel = hand_velocity(p, state.q, state.qd)
+    dist2 = np.sum((pos - target) ** 2, axis=-1)
+    speed2 = np.sum(vel ** 2, axis=-1)
+    return (dist2 <= p.goal_radius ** 2) & (speed2 <= p.goal_speed ** 2)
+
+
+def check_targets(p: ArmParams, targets: np.ndarray) -> np.ndarray:
+    """Targets as a finite (B, 2) array inside the workspace; raises ValueError with the reason."""
+    t = np.array(targets, dtype=float, ndmin=2)
+    if t.ndim != 2 or t.shape[1] != 2:
+        raise ValueError(f"targets must have shape (B, 2) or (2,), got {np.shape(targets)}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("targets must be finite numbers (got NaN or inf)")
+    inverse_kinematics(p, t)   # raises with a clear message if any is unreachable
+    return t
+
+
+# ---------------------------------------------------------------------------------------------------
+# Target sets
+# ---------------------------------------------------------------------------------------------------
+def generate_learning_targets(p: ArmParams, rng: np.random.Generator, n: int = 50) -> np.ndarray:
+    """n targets ~ N(LEARNING_MEAN, LEARNING_STD^2 I), unreachable draws rejected; (n, 2) in m."""
+    out = []
+    while len(out) < n:
+        xy = rng.normal(LEARNING_MEAN, LEARNING_STD, size=2)
+        if reachable(p, xy):
+            out.append(xy)
+    return np.array(out)
+
+
+def grid_test_targets(p: ArmParams) -> np.ndarray:
+    """The test set T: joint-space grid, q1 10 x q2 12 over the ranges, kept where q2 > 10 deg, y > 0."""
+    q1 = np.linspace(p.q_min[0], p.q_max[0], 10)
+    q2 = np.linspace(p.q_min[1], p.q_max[1], 12)
+    qq = np.stack(np.meshgrid(q1, q2, indexing="ij"), axis=-1).reshape(-1, 2)
+    xy = hand_position(p, qq)
+    keep = (qq[:, 1] > math.radians(10.0)) & (xy[:, 1] > 0.0)
+    return xy[keep]
+
+
+def make_target_sets(p: Optional[ArmParams] = None) -> dict[str, np.ndarray]:
+    """The target sets in m: {'L': (50, 2), 'T': (94, 2), 'A': (2,), 'B': (2,)}.
+
+    L is read from the shipped data file (the draw of generate_learning_targets with LEARNING_SEED);
+    T is computed from the joint grid; A and B are the paper's adaptation targets.
+    """
+    p = p or ArmParams()
+    with open(TARGET_FILE, encoding="utf-8") as fh:
+        data = json.load(fh)
+    learning = np.asarray(data["L"], dtype=float)
+    if learning.shape != (50, 2):
+        raise ValueError(f"{TARGET_FILE}: L must hold 50 targets, found shape {learning.shape}")
+    return {"L": learning, "T": grid_test_targets(p),
+            "A": np.array(TARGET_A), "B": np.array(TARGET_B)}
+
+
+def write_target_file(p: ArmParams, path: Path = TARGET_FILE) -> None:
+    """Regenerate the shipped target file (L from LEARNING_SEED)."""
+    learning = generate_learning_targets(p, np.random.default_rng(LEARNING_SEED))
+    data = {"description": "Learning set L: 50 reachable targets ~ N((0, 0.44), 0.05^2 I) in m, "
+                           f"numpy default_rng({LEARNING_SEED})",
+            "seed": LEARNING_SEED, "L": learning.tolist()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+
+
+def parse_targets(p: ArmParams, spec: str) -> tuple[str, np.ndarray]:
+    """A target spec 'L', 'T', 'A', 'B' or 'X,Y' (m) -> (name, (M, 2) array); ValueError if bad."""
+    sets = make_target_sets(p)
+    if spec in sets:
+        return spec, np.array(sets[spec], ndmin=2)
+    try:
+        xy = np.array([float(v) for v in spec.split(",")])
+    except ValueError:
+        raise ValueError(f"target spec {spec!r} is neither L, T, A, B nor 'X,Y'") from None
+    if xy.shape != (2,):
+        raise ValueError(f"target spec {spec!r}: expected two numbers 'X,Y'")
+    return spec, check_targets(p, xy)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Rollouts
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class Trajectories:
+    """Recorded episodes, padded to the longest: steps[b] commands, steps[b] + 1 states per episode.
+
+    q, qd (B, K+1, 2); a (B, K+1, 6); hand (B, K+1, 2); u (B, K, 6); rows past an episode's end are NaN.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    a: np.ndarray
+    hand: np.ndarray
+    u: np.ndarray
+
+    def episode(self, b: int, steps: int) -> dict[str, np.ndarray]:
+        """Episode b's arrays cut to its length."""
+        return {"q": self.q[b, :steps + 1], "qd": self.qd[b, :steps + 1], "a": self.a[b, :steps + 1],
+                "hand": self.hand[b, :steps + 1], "u": self.u[b, :steps]}
+
+
+@dataclass
+class RolloutResult:
+    """Per-episode outcome of a batched rollout (all arrays of shape (B,))."""
+
+    J: np.ndarray
+    reached: np.ndarray
+    steps: np.ndarray
+    duration: np.ndarray
+    effort: np.ndarray
+    final_distance: np.ndarray
+    targets: np.ndarray
+    trajectories: Optional[Trajectories] = None
+
+    def summary(self) -> dict:
+        """Mean/std of J, success rate and mean duration over the batch."""
+        return {"J_mean": float(np.mean(self.J)), "J_std": float(np.std(self.J)),
+                "success": float(np.mean(self.reached)),
+                "duration_mean": float(np.mean(self.duration)), "n": int(self.J.size)}
+
+
+def rollout(p: ArmParams, policy: Policy, targets: np.ndarray, start: Optional[PlantState] = None,
+            record: bool = False, max_steps: Optional[int] = None) -> RolloutResult:
+    """Run one episode per target with a batched policy until each reaches the goal or times out.
+
+    targets (B, 2) in m (checked: finite and reachable).  start: a PlantState of batch B or 1 (default:
+    the task's start).  The policy is called with the sub-batch of still-running episodes only, as
+    ``policy(state, target, rows, k)`` where rows are those episodes' indices in the batch.
+    Returns a RolloutResult; with record=True it holds the padded Trajectories.
+    """
+    targets = check_targets(p, targets)
+    n = targets.shape[0]
+    if start is None:
+        start = start_state(p, 1)
+    if start.batch == 1 and n > 1:
+        start = PlantState(*(np.repeat(x, n, axis=0) for x in start))
+    if start.batch != n:
+        raise ValueError(f"start state batch {start.batch} does not match {n} targets")
+    k_max = p.max_steps if max_steps is None else int(max_steps)
+    dt_c, gamma = p.dt_control, p.gamma
+    state = start.copy()
+    J = np.zeros(n)
+    effort = np.zeros(n)
+    steps = np.full(n, k_max, dtype=int)
+    reached = np.zeros(n, dtype=bool)
+    if record:
+        q_tr = np.full((n, k_max + 1, 2), np.nan)
+        qd_tr = np.full((n, k_max + 1, 2), np.nan)
+        a_tr = np.full((n, k_max + 1, 6), np.nan)
+        u_tr = np.full((n, k_max, 6), np.nan)
+        q_tr[:, 0], qd_tr[:, 0], a_tr[:, 0] = state.q, state.qd, state.a
+    rows = np.arange(n)
+    sub = state
+    disc = 1.0
+    for k in range(k_max):
+        if rows.size == 0:
+            break
+        u = np.asarray(policy(sub, targets[rows], rows, k), dtype=float)
+        if u.shape != (rows.size, 6):
+            raise ValueError(f"policy returned shape {u.shape}, expected ({rows.size}, 6)")
+        u = np.clip(np.nan_to_num(u, nan=0.0), 0.0, 1.0)
+        sub = control_step(p, sub, u)
+        e = np.sum(u * u, axis=1) * dt_c
+        done = in_goal(p, sub, targets[rows])
+        J[rows] += disc * (p.alpha * e - p.beta * done)
+        effort[rows] += e
+        if record:
+            u_tr[rows, k] = u
+            q_tr[rows, k + 1], qd_tr[rows, k + 1], a_tr[rows, k + 1] = sub.q, sub.qd, sub.a
+        state.q[rows], state.qd[rows], state.a[rows] = sub.q, sub.qd, sub.a
+        if done.any():
+            finished = rows[done]
+            reached[finished] = True
+            steps[finished] = k + 1
+            keep = ~done
+            rows = rows[keep]
+            sub = sub.take(keep)
+        disc *= gamma
+    final = np.linalg.norm(hand_position(p, state.q) - targets, axis=1)
+    traj = None
+    if record:
+        hand = hand_position(p, q_tr)
+        traj = Trajectories(q_tr, qd_tr, a_tr, hand, u_tr)
+    return RolloutResult(J=J, reached=reached, steps=steps, duration=steps * dt_c, effort=effort,
+                         final_distance=final, targets=targets, trajectories=traj)
+
+
+def episode_cost(p: ArmParams, u: np.ndarray, reached_step: Optional[int]) -> float:
+    """J of one command sequence u (K, 6) whose state first enters G after step reached_step (1-based)."""
+    u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+    disc = p.gamma ** np.arange(u.shape[0])
+    J = float(np.sum(disc * p.alpha * np.sum(u * u, axis=1) * p.dt_control))
+    if reached_step is not None:
+        J -= p.beta * p.gamma ** (reached_step - 1)
+    return J
+
+
+def open_loop_policy(commands: np.ndarray) -> Policy:
+    """A policy replaying one command sequence (K, 6) for every episode (zeros after its end)."""
+    commands = np.asarray(commands, dtype=float)
+
+    def policy(state: PlantState, target: np.ndarray, rows: np.ndarray, k: int) -> np.ndarray:
+        u = commands[k] if k < commands.shape[0] else np.zeros(6)
+        return np.repeat(u[None, :], state.batch, axis=0)
+
+    return policy

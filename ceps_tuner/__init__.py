@@ -1,0 +1,1 @@
+"""ceps_tuner package."""

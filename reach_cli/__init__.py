@@ -1,0 +1,1 @@
+"""reach_cli: the adaptive-reach command line, experiments and reports."""

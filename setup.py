@@ -1,0 +1,27 @@
+"""pip install of the adaptive_reach Python packages (library use without ROS, console commands).
+
+The ROS 2 package itself (interfaces, executables under lib/adaptive_reach) is built by colcon from
+package.xml/CMakeLists.txt; this file installs the same Python packages for use as a library.
+"""
+
+from glob import glob
+
+from setuptools import setup
+
+setup(
+    name="adaptive-reach",
+    version="0.1.0",
+    description="Fast adaptive near-optimal reaching policies: NOPS, XCSF, CEPS for a 6-muscle arm",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    packages=["arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner", "reach_cli"],
+    package_data={"arm_sim": ["data/*.json"]},
+    data_files=[
+        ("share/adaptive_reach/msg", glob("msg/*.msg")),
+        ("share/adaptive_reach/srv", glob("srv/*.srv")),
+        ("share/adaptive_reach/action", glob("action/*.action")),
+    ],
+    install_requires=["numpy>=1.24", "scipy>=1.10", "rosbags>=0.11", "mcap>=1.1", "numba>=0.59"],
+    extras_require={"plots": ["matplotlib>=3.7"], "peer": ["xcsf==1.5.0"], "cluster": ["dask[distributed]"]},
+    entry_points={"console_scripts": ["adaptive-reach = reach_cli.main:main"]},
+)
