@@ -1,7 +1,47 @@
-"""The adaptive-reach command line."""
+"""The adaptive-reach command line: one entry point, one sub-command per job.
+
+Run `adaptive-reach --help` for the list; each sub-command's module holds its options and work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
 import sys
+
+# name -> (module in reach_cli, one-line help)
+COMMANDS = {
+    "demo": ("cmd_demo", "the main job on its embedded default (what `make demo` runs)"),
+    "bag": ("cmd_bag", "inspect or repair episode bags: bag info|repair BAG"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="adaptive-reach", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        mod = importlib.import_module(f"reach_cli.{module}")
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
 
 
 def main(argv=None) -> int:
-    print("adaptive-reach: not yet", file=sys.stderr)
-    return 1
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"adaptive-reach {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

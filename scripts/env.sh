@@ -10,7 +10,9 @@ else
   _ar_py="$(ls -d "$_ar_root"/install/lib/python3*/site-packages 2>/dev/null | head -n1)"
   export AMENT_PREFIX_PATH="$_ar_root/install:$_ar_root/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
   export CMAKE_PREFIX_PATH="$_ar_root/install:$_ar_root/.venv${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
-  export PYTHONPATH="$_ar_py${PYTHONPATH:+:$PYTHONPATH}"
+  # The sources first (colcon's symlink install holds only the files present at build time), then
+  # the generated interfaces.
+  export PYTHONPATH="$_ar_root:$_ar_py${PYTHONPATH:+:$PYTHONPATH}"
   export LD_LIBRARY_PATH="$_ar_root/install/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
   export PATH="$_ar_root/install/lib/adaptive_reach:$PATH"
   export ADAPTIVE_REACH_ROOT="$_ar_root"

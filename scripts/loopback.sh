@@ -4,7 +4,6 @@ _ar_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)"
 export FASTRTPS_DEFAULT_PROFILES_FILE="$_ar_root/config/fastdds_loopback.xml"
 export FASTDDS_DEFAULT_PROFILES_FILE="$_ar_root/config/fastdds_loopback.xml"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export ROS_LOCALHOST_ONLY=0
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ($$ % 100) + 110 ))}"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 unset _ar_root

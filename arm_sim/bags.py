@@ -1,0 +1,583 @@
+"""Episode bags: one reader/writer for the simulator node, demonstrations and training.
+
+An episode bag is a rosbag2 (v9) MCAP folder, zstd chunk compression, written with rosbags from CDR
+bytes, readable by rosbags, `ros2 bag` (apt Jazzy) and Foxglove.  Topics, in time order:
+
+    /arm/episode_info    std_msgs/String (JSON)       first message: format, parameters, who drives
+    /arm/state           adaptive_reach/ArmState      K + 1 states (step 0 = the start)
+    /joint_states        sensor_msgs/JointState       the same states for standard tools
+    /arm/command         adaptive_reach/MuscleCommand K commands as applied
+    /arm/label           adaptive_reach/MuscleCommand optional: a planner's command at each state
+    /arm/episode_result  adaptive_reach/EpisodeResult last message (absent if the episode was cut)
+
+The parameters are also in metadata.yaml's custom_data.  Because the info message comes first and chunks
+are flushed while recording, a process killed mid-episode leaves a folder whose complete chunks
+`read_episodes` still reads (the episode then has no result) and that `repair_bag` rewrites whole.
+Shapes: K control steps; q, qd, hand, hand_velocity (K+1, 2); a (K+1, 6); u, labels (K, 6); t (K+1,) s.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+
+from .interfaces import typestore
+from .params import JOINT_NAMES, ArmParams
+
+BAG_FORMAT = "adaptive_reach.episode"
+BAG_FORMAT_VERSION = 1
+TOPICS = {
+    "/arm/episode_info": "std_msgs/msg/String",
+    "/arm/state": "adaptive_reach/msg/ArmState",
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/arm/command": "adaptive_reach/msg/MuscleCommand",
+    "/arm/label": "adaptive_reach/msg/MuscleCommand",
+    "/arm/episode_result": "adaptive_reach/msg/EpisodeResult",
+}
+#: Deterministic clock origin of offline episodes (ns): 2011-07-12, the GECCO 2011 paper's conference.
+OFFLINE_EPOCH_NS = 1_310_428_800 * 1_000_000_000
+
+
+class BagError(ValueError):
+    """A bag that cannot be read: corrupt, foreign, or from a newer format version."""
+
+
+@dataclass
+class EpisodeSummary:
+    """The EpisodeResult of one episode."""
+
+    target: np.ndarray
+    cost: float
+    effort: float
+    duration: float
+    reached: bool
+    steps: int
+    final_distance: float
+    controller: str = ""
+    policy_version: int = 0
+    episode_id: int = 0
+    missed_deadlines: int = 0
+    bag_path: str = ""
+    outcome: str = ""
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["target"] = [float(v) for v in self.target]
+        return d
+
+
+@dataclass
+class Episode:
+    """One recorded episode (arrays as in the module docstring)."""
+
+    episode_id: int
+    target: np.ndarray
+    controller: str
+    policy_version: int
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    a: np.ndarray
+    hand: np.ndarray
+    hand_velocity: np.ndarray
+    u: np.ndarray
+    labels: Optional[np.ndarray] = None
+    labeller: str = ""
+    result: Optional[EpisodeSummary] = None
+    info: dict = field(default_factory=dict)
+    path: str = ""
+
+    @property
+    def steps(self) -> int:
+        return int(self.u.shape[0])
+
+    @property
+    def complete(self) -> bool:
+        """True when the episode's result was recorded."""
+        return self.result is not None
+
+    def params(self) -> Optional[ArmParams]:
+        """The plant parameters the episode was recorded with, if stored."""
+        d = self.info.get("params")
+        return ArmParams.from_dict(d) if d else None
+
+
+# ---------------------------------------------------------------------------------------------------
+# Writing
+# ---------------------------------------------------------------------------------------------------
+def _stamp(store, t_ns: int):
+    return store.types["builtin_interfaces/msg/Time"](sec=int(t_ns // 1_000_000_000),
+                                                      nanosec=int(t_ns % 1_000_000_000))
+
+
+def _header(store, t_ns: int, frame: str = "world"):
+    return store.types["std_msgs/msg/Header"](stamp=_stamp(store, t_ns), frame_id=frame)
+
+
+def _point(store, xy, z: float = 0.0):
+    return store.types["geometry_msgs/msg/Point"](x=float(xy[0]), y=float(xy[1]), z=float(z))
+
+
+class EpisodeBagWriter:
+    """Streams one episode into a new rosbag2 MCAP folder.
+
+    Use as a context manager or call close(); abort() removes nothing and closes what was written.
+    info: JSON-able dict (controller, policy_version, episode_id, target, anything else); params: the
+    plant parameters, stored in the info message and in metadata.yaml.
+    """
+
+    def __init__(self, path: str | os.PathLike, params: ArmParams, info: dict,
+                 flush_every: int = 50, compress: bool = True):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+        self.path = Path(path)
+        if self.path.exists():
+            raise FileExistsError(f"{self.path} exists already; bags are never overwritten")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._store = typestore()
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._info = {"format": BAG_FORMAT, "format_version": BAG_FORMAT_VERSION,
+                      "params": params.to_dict(), **_jsonable(info)}
+        self._writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
+        self._writer.set_custom_data("adaptive_reach.info", json.dumps(self._info, sort_keys=True))
+        self._writer.open()
+        self._conns = {topic: self._writer.add_connection(topic, msgtype, typestore=self._store)
+                       for topic, msgtype in TOPICS.items()}
+        self._flush_every = max(1, int(flush_every))
+        self._since_flush = 0
+        self._closed = False
+        self.episode_id = int(info.get("episode_id", 0))
+        self.target = np.asarray(info.get("target", (math.nan, math.nan)), dtype=float)
+        self._t0 = None
+
+    # -- low level --
+    def _write(self, topic: str, t_ns: int, msg) -> None:
+        data = self._store.serialize_cdr(msg, TOPICS[topic])
+        self._writer.write(self._conns[topic], int(t_ns), data)
+        self._since_flush += 1
+        if self._since_flush >= self._flush_every:
+            self.flush()
+
+    def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        """Write already-serialised CDR bytes (a recorder's raw subscription)."""
+        self._writer.write(self._conns[topic], int(t_ns), bytes(data))
+
+    def flush(self) -> None:
+        """Close the pending chunk and push it to disk, so a kill loses nothing written before."""
+        storage = getattr(self._writer, "storage", None)
+        chunk = getattr(storage, "chunk", None)
+        if chunk is not None and chunk.bio.tell() and hasattr(storage, "close_chunk"):
+            storage.close_chunk()
+            storage.bio.flush()
+            os.fsync(storage.bio.fileno())
+        self._since_flush = 0
+
+    # -- messages --
+    def info(self, t_ns: int) -> None:
+        """The episode_info message; write it first."""
+        self._t0 = int(t_ns)
+        self._write("/arm/episode_info", t_ns,
+                    self._store.types["std_msgs/msg/String"](data=json.dumps(self._info, sort_keys=True)))
+        self.flush()
+
+    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, in_goal: bool) -> None:
+        """One ArmState (and the matching JointState)."""
+        st = self._store.types
+        msg = st["adaptive_reach/msg/ArmState"](
+            header=_header(self._store, t_ns), q=np.asarray(q, dtype=np.float64),
+            qd=np.asarray(qd, dtype=np.float64), activation=np.asarray(a, dtype=np.float64),
+            hand=_point(self._store, hand),
+            hand_velocity=st["geometry_msgs/msg/Vector3"](x=float(hand_velocity[0]),
+                                                          y=float(hand_velocity[1]), z=0.0),
+            target=_point(self._store, self.target), episode_id=self.episode_id, step=int(step),
+            in_goal=bool(in_goal))
+        self._write("/arm/state", t_ns, msg)
+        js = st["sensor_msgs/msg/JointState"](
+            header=_header(self._store, t_ns, ""), name=list(JOINT_NAMES),
+            position=np.asarray(q, dtype=np.float64), velocity=np.asarray(qd, dtype=np.float64),
+            effort=np.zeros(0, dtype=np.float64))
+        self._write("/joint_states", t_ns, js)
+
+    def command(self, t_ns: int, step: int, u, controller: str, policy_version: int = 0,
+                topic: str = "/arm/command") -> None:
+        """One MuscleCommand as applied (or, with topic='/arm/label', a planner's label)."""
+        msg = self._store.types["adaptive_reach/msg/MuscleCommand"](
+            header=_header(self._store, t_ns), excitation=np.asarray(u, dtype=np.float64),
+            controller=str(controller), policy_version=int(policy_version),
+            episode_id=self.episode_id, step=int(step))
+        self._write(topic, t_ns, msg)
+
+    def result(self, t_ns: int, summary: EpisodeSummary) -> None:
+        """The EpisodeResult; write it last."""
+        msg = self._store.types["adaptive_reach/msg/EpisodeResult"](
+            target=_point(self._store, summary.target), cost=float(summary.cost),
+            effort=float(summary.effort), duration=float(summary.duration),
+            reached=bool(summary.reached), steps=int(summary.steps),
+            final_distance=float(summary.final_distance), controller=str(summary.controller),
+            policy_version=int(summary.policy_version), episode_id=int(summary.episode_id),
+            missed_deadlines=int(summary.missed_deadlines), bag_path=str(summary.bag_path),
+            outcome=str(summary.outcome))
+        self._write("/arm/episode_result", t_ns, msg)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def write_episode(path: str | os.PathLike, params: ArmParams, episode: Episode,
+                  t0_ns: Optional[int] = None, extra_info: Optional[dict] = None) -> Path:
+    """Write a whole Episode as a bag folder (offline demonstrations, relabelled data); returns path.
+
+    Timestamps: t0_ns (default: a deterministic offline clock from the episode id) + episode.t.
+    """
+    if t0_ns is None:
+        t0_ns = OFFLINE_EPOCH_NS + int(episode.episode_id) * 10_000_000_000
+    info = {**episode.info, **(extra_info or {}), "controller": episode.controller,
+            "policy_version": int(episode.policy_version), "episode_id": int(episode.episode_id),
+            "target": [float(v) for v in episode.target]}
+    if episode.labeller:
+        info["labeller"] = episode.labeller
+    info.pop("params", None)
+    info.pop("format", None)
+    info.pop("format_version", None)
+    ts = t0_ns + np.round(np.asarray(episode.t) * 1e9).astype(np.int64)
+    from .plant import PlantState
+    from .task import in_goal
+    goal = in_goal(params, PlantState(episode.q, episode.qd, episode.a),
+                   np.broadcast_to(episode.target, (episode.q.shape[0], 2)))
+    with EpisodeBagWriter(path, params, info) as w:
+        w.info(t0_ns)
+        for k in range(episode.q.shape[0]):
+            w.state(ts[k], k, episode.q[k], episode.qd[k], episode.a[k], episode.hand[k],
+                    episode.hand_velocity[k], goal[k])
+            if k < episode.steps:
+                w.command(ts[k], k, episode.u[k], episode.controller, episode.policy_version)
+                if episode.labels is not None:
+                    w.command(ts[k], k, episode.labels[k], episode.labeller or "label",
+                              topic="/arm/label")
+        if episode.result is not None:
+            w.result(ts[-1], episode.result)
+    return Path(path)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class BagContents:
+    """What one bag file holds: its episodes, message counts per topic and whether it was cut short."""
+
+    path: Path
+    episodes: list
+    topic_counts: dict
+    topic_types: dict
+    truncated: bool
+    error: str = ""
+    raw: list = field(default_factory=list)   # (topic, msgtype, t_ns, cdr bytes) if requested
+
+
+def find_bag_files(path: str | os.PathLike) -> list[Path]:
+    """The .mcap files of a bag folder, a bare .mcap file, or a directory of bag folders (sorted)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no bag at {path}")
+    if path.is_file():
+        if path.suffix != ".mcap":
+            raise BagError(f"{path}: not an MCAP file (expected a .mcap file or a rosbag2 folder)")
+        return [path]
+    files = sorted(path.rglob("*.mcap"))
+    if not files:
+        raise BagError(f"{path}: no .mcap files inside (is this a rosbag2 MCAP folder?)")
+    return files
+
+
+def _iter_records(fh):
+    """(schemas, channels, messages) from an MCAP stream, stopping cleanly at a cut or corrupt tail."""
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    reader = StreamReader(fh, record_size_limit=1 << 30)
+    it = reader.records
+    while True:
+        try:
+            rec = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - any decoder error marks where the readable part ends
+            # A record cut by a kill (McapError EndOfFile), a torn chunk (zstd/CRC error): the tail is lost.
+            yield ("error", f"{type(exc).__name__}: {exc}")
+            return
+        if isinstance(rec, (Schema, Channel, Message)):
+            yield ("record", rec)
+        elif type(rec).__name__ == "Footer":
+            yield ("footer", rec)
+
+
+def read_bag_file(path: str | os.PathLike, keep_raw: bool = False) -> BagContents:
+    """Read one .mcap file of episode bags, tolerating a cut or corrupt tail (truncated=True)."""
+    path = Path(path)
+    store = typestore()
+    schemas, channels = {}, {}
+    counts: dict[str, int] = {}
+    types: dict[str, str] = {}
+    msgs: list[tuple[str, int, object]] = []
+    raw = []
+    truncated, error, footer = False, "", False
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+        if head != b"\x89MCAP0\r\n":
+            raise BagError(f"{path}: not an MCAP file (bad magic)")
+        fh.seek(0)
+        for kind, rec in _iter_records(fh):
+            if kind == "error":
+                truncated, error = True, rec
+                break
+            if kind == "footer":
+                footer = True
+                continue
+            name = type(rec).__name__
+            if name == "Schema":
+                schemas[rec.id] = rec
+            elif name == "Channel":
+                channels[rec.id] = rec
+            else:
+                ch = channels.get(rec.channel_id)
+                if ch is None:
+                    continue
+                msgtype = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+                counts[ch.topic] = counts.get(ch.topic, 0) + 1
+                types[ch.topic] = msgtype
+                if keep_raw:
+                    raw.append((ch.topic, msgtype, rec.log_time, bytes(rec.data)))
+                if ch.topic in TOPICS and msgtype == TOPICS[ch.topic]:
+                    msgs.append((ch.topic, rec.log_time, store.deserialize_cdr(bytes(rec.data), msgtype)))
+    if not footer and not truncated:
+        truncated, error = True, "no MCAP footer (the writer did not close the file)"
+    episodes = _assemble(msgs, path)
+    return BagContents(path=path, episodes=episodes, topic_counts=counts, topic_types=types,
+                       truncated=truncated, error=error, raw=raw)
+
+
+def _assemble(msgs, path: Path) -> list[Episode]:
+    """Group decoded messages into Episodes (by episode id, in time order)."""
+    infos, states, cmds, labels, results = {}, {}, {}, {}, {}
+    current = None
+    for topic, t_ns, m in msgs:
+        if topic == "/arm/episode_info":
+            try:
+                info = json.loads(m.data)
+            except json.JSONDecodeError as exc:
+                raise BagError(f"{path}: episode_info is not JSON ({exc})") from None
+            if info.get("format") != BAG_FORMAT:
+                raise BagError(f"{path}: not an adaptive_reach episode bag (format {info.get('format')!r})")
+            version = info.get("format_version")
+            if not isinstance(version, int) or version > BAG_FORMAT_VERSION:
+                raise BagError(f"{path}: episode bag format version {version!r} is newer than this "
+                               f"software reads ({BAG_FORMAT_VERSION}); update adaptive_reach")
+            current = int(info.get("episode_id", 0))
+            infos[current] = (t_ns, info)
+        elif topic == "/arm/state":
+            states.setdefault(m.episode_id, []).append((t_ns, m))
+        elif topic == "/arm/command":
+            cmds.setdefault(m.episode_id, []).append(m)
+        elif topic == "/arm/label":
+            labels.setdefault(m.episode_id, []).append(m)
+        elif topic == "/arm/episode_result":
+            results[m.episode_id] = m
+    episodes = []
+    for eid in sorted(set(infos) | set(states)):
+        t0, info = infos.get(eid, (None, {}))
+        st = states.get(eid, [])
+        if not st:
+            continue
+        st.sort(key=lambda x: x[1].step)
+        t0 = st[0][0] if t0 is None else t0
+        q = np.array([m.q for _, m in st], dtype=float)
+        qd = np.array([m.qd for _, m in st], dtype=float)
+        a = np.array([m.activation for _, m in st], dtype=float)
+        hand = np.array([[m.hand.x, m.hand.y] for _, m in st], dtype=float)
+        hv = np.array([[m.hand_velocity.x, m.hand_velocity.y] for _, m in st], dtype=float)
+        t = np.array([(ts - st[0][0]) * 1e-9 for ts, _ in st])
+        c = sorted(cmds.get(eid, []), key=lambda m: m.step)
+        n_states = len(st)
+        c = [m for m in c if m.step < n_states - 1]
+        u = np.array([np.asarray(m.excitation, dtype=float) for m in c]).reshape(-1, 6)
+        # A cut recording can hold a last command without its resulting state: keep whole steps only.
+        k = min(u.shape[0], n_states - 1)
+        lab = sorted(labels.get(eid, []), key=lambda m: m.step)
+        lab_u = None
+        labeller = info.get("labeller", "")
+        if lab:
+            lab_u = np.array([np.asarray(m.excitation, dtype=float) for m in lab]).reshape(-1, 6)
+            k = min(k, lab_u.shape[0])
+            lab_u = lab_u[:k]
+            labeller = labeller or lab[0].controller
+        res = results.get(eid)
+        summary = None
+        if res is not None:
+            summary = EpisodeSummary(
+                target=np.array([res.target.x, res.target.y]), cost=res.cost, effort=res.effort,
+                duration=res.duration, reached=bool(res.reached), steps=int(res.steps),
+                final_distance=res.final_distance, controller=res.controller,
+                policy_version=int(res.policy_version), episode_id=int(res.episode_id),
+                missed_deadlines=int(res.missed_deadlines), bag_path=res.bag_path, outcome=res.outcome)
+        target = np.asarray(info.get("target", [st[0][1].target.x, st[0][1].target.y]), dtype=float)
+        episodes.append(Episode(
+            episode_id=eid, target=target, controller=info.get("controller", c[0].controller if c else ""),
+            policy_version=int(info.get("policy_version", 0)), t=t[:k + 1], q=q[:k + 1], qd=qd[:k + 1],
+            a=a[:k + 1], hand=hand[:k + 1], hand_velocity=hv[:k + 1], u=u[:k], labels=lab_u,
+            labeller=labeller, result=summary, info=info, path=str(path)))
+    return episodes
+
+
+def read_episodes(path: str | os.PathLike, complete_only: bool = False) -> list[Episode]:
+    """All episodes of a bag folder, a .mcap file or a directory of bag folders, in path order.
+
+    Cut recordings give their whole steps (result None); complete_only=True keeps finished episodes.
+    Raises BagError for corrupt or foreign files and bags of a newer format version.
+    """
+    out = []
+    for f in find_bag_files(path):
+        contents = read_bag_file(f)
+        out.extend(e for e in contents.episodes if e.complete or not complete_only)
+    return out
+
+
+def bag_info(path: str | os.PathLike) -> str:
+    """A human-readable listing of a bag's files, topics and episodes."""
+    lines = []
+    for f in find_bag_files(path):
+        c = read_bag_file(f)
+        size = f.stat().st_size
+        state = "cut short: " + c.error if c.truncated else "complete"
+        lines.append(f"{f}  ({size / 1024:.1f} KiB, {state})")
+        for topic in sorted(c.topic_counts):
+            lines.append(f"  {topic:<22} {c.topic_types.get(topic, ''):<36} {c.topic_counts[topic]:>6} msgs")
+        for e in c.episodes:
+            if e.result is not None:
+                r = e.result
+                lines.append(f"  episode {e.episode_id}: target ({e.target[0]:+.3f}, {e.target[1]:+.3f}) "
+                             f"controller {e.controller or '?'} v{e.policy_version}  J={r.cost:+.5f} "
+                             f"{'reached' if r.reached else r.outcome or 'not reached'} "
+                             f"in {r.duration:.2f} s, effort {r.effort:.3g}")
+            else:
+                lines.append(f"  episode {e.episode_id}: target ({e.target[0]:+.3f}, {e.target[1]:+.3f}) "
+                             f"controller {e.controller or '?'}  {e.steps} steps recorded, no result "
+                             f"(recording was cut)")
+    return "\n".join(lines)
+
+
+def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None) -> Path:
+    """Rewrite a cut or index-less bag as a complete rosbag2 folder holding every readable message.
+
+    path: the bag folder (or its .mcap).  out: where to write (default: replace path in place, the
+    original .mcap kept as <name>.mcap.orig).  Returns the repaired folder.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+    path = Path(path)
+    folder = path.parent if path.is_file() else path
+    files = find_bag_files(path)
+    contents = [read_bag_file(f, keep_raw=True) for f in files]
+    info_json = None
+    for c in contents:
+        for topic, _, _, data in c.raw:
+            if topic == "/arm/episode_info":
+                info_json = typestore().deserialize_cdr(data, TOPICS[topic]).data
+                break
+    in_place = out is None
+    target = Path(out) if out is not None else folder.with_name(folder.name + ".repairing")
+    if target.exists():
+        raise FileExistsError(f"{target} exists already")
+    store = typestore()
+    writer = Writer(target, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    if info_json:
+        writer.set_custom_data("adaptive_reach.info", info_json)
+        writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
+    writer.open()
+    conns = {}
+    for c in contents:
+        for topic, msgtype, t_ns, data in c.raw:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(conns[topic], t_ns, data)
+    writer.close()
+    if in_place:
+        final = folder
+        backup = folder.with_name(folder.name + ".orig")
+        if backup.exists():
+            shutil.rmtree(backup)
+        folder.rename(backup)
+        target.rename(final)
+        # The new folder's mcap is named after the temporary folder: give it the folder's name.
+        for f in final.glob("*.mcap"):
+            f.rename(final / f"{final.name}.mcap")
+        meta = final / "metadata.yaml"
+        meta.write_text(meta.read_text(encoding="utf-8").replace(target.name, final.name), encoding="utf-8")
+        return final
+    return target
+
+
+def episodes_from_rollout(p: ArmParams, res, controller: str, policy_version: int = 0,
+                          first_id: int = 1, info: Optional[dict] = None) -> list[Episode]:
+    """Episodes (with results) from a recorded arm_sim.task.RolloutResult (rollout(..., record=True))."""
+    from .plant import hand_velocity
+
+    if res.trajectories is None:
+        raise ValueError("the rollout was not recorded (call rollout(..., record=True))")
+    out = []
+    for b in range(res.J.shape[0]):
+        n = int(res.steps[b])
+        tr = res.trajectories.episode(b, n)
+        eid = first_id + b
+        summary = EpisodeSummary(
+            target=np.array(res.targets[b]), cost=float(res.J[b]), effort=float(res.effort[b]),
+            duration=float(res.duration[b]), reached=bool(res.reached[b]), steps=n,
+            final_distance=float(res.final_distance[b]), controller=controller,
+            policy_version=int(policy_version), episode_id=eid,
+            outcome="reached" if res.reached[b] else "timeout")
+        out.append(Episode(
+            episode_id=eid, target=np.array(res.targets[b]), controller=controller,
+            policy_version=int(policy_version), t=np.arange(n + 1) * p.dt_control, q=tr["q"],
+            qd=tr["qd"], a=tr["a"], hand=tr["hand"], hand_velocity=hand_velocity(p, tr["q"], tr["qd"]),
+            u=tr["u"], result=summary, info=dict(info or {})))
+    return out
+
+
+def episode_dirname(prefix: str, episode_id: int, target: Iterable[float]) -> str:
+    """A bag folder name: <prefix>_<id>_<x>_<y> (target in mm, so names sort and stay readable)."""
+    x, y = (int(round(1000 * float(v))) for v in target)
+    return f"{prefix}_{int(episode_id):05d}_x{x:+05d}_y{y:+05d}"
+
+
+def _jsonable(d: dict) -> dict:
+    def conv(v):
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        if isinstance(v, (np.floating, np.integer, np.bool_)):
+            return v.item()
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [conv(x) for x in v]
+        return v
+    return conv(dict(d))

@@ -1,0 +1,192 @@
+"""The arm simulator node: steps the plant, publishes its state, records every episode.
+
+Topics: publishes /arm/state (ArmState), /joint_states (sensor_msgs/JointState), /arm/episode_result
+(EpisodeResult), /arm/refused (std_msgs/String: why a command was refused), /arm/markers
+(visualization_msgs/MarkerArray, optional); takes /arm/command (MuscleCommand).
+Services: /arm/reset (ResetArm).
+Modes: realtime (a timer steps the plant at control_rate holding the latest command) and lockstep (each
+accepted command advances one control period and the new state is published: deterministic closed loops).
+Plant parameters are declared read-only with the prefix ``plant.``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from rclpy.node import Node
+from rcl_interfaces.msg import ParameterDescriptor
+from std_msgs.msg import String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
+from adaptive_reach.srv import ResetArm
+
+from . import convert
+from .params import ArmParams
+from .plant import elbow_position
+from .simulator import Simulator, validate_command
+
+
+class ArmSimNode(Node):
+    """Thin ROS wrapper of arm_sim.simulator.Simulator."""
+
+    def __init__(self, **kwargs):
+        super().__init__("arm_sim", **kwargs)
+        d = self.declare_parameter
+        d("mode", "realtime", ParameterDescriptor(description="realtime (wall clock) or lockstep "
+                                                              "(one control period per command)"))
+        d("control_rate", 100.0, ParameterDescriptor(description="realtime: control steps per second "
+                                                                 "(the plant still integrates dt_control)"))
+        d("record", True, ParameterDescriptor(description="record every episode to a bag"))
+        d("bag_dir", "bags/sim", ParameterDescriptor(description="folder for episode bags"))
+        d("markers", True, ParameterDescriptor(description="publish RViz markers of the arm and target"))
+        d("marker_every", 5, ParameterDescriptor(description="publish markers every N steps"))
+        d("idle_rate", 10.0, ParameterDescriptor(description="state publication rate when no episode runs "
+                                                             "(Hz, 0 = none)"))
+        convert.declare_dataclass_parameters(self, ArmParams, prefix="plant.", read_only=True)
+        self.params = convert.dataclass_from_parameters(self, ArmParams, prefix="plant.")
+        self.mode = self.get_parameter("mode").value
+        if self.mode not in ("realtime", "lockstep"):
+            raise ValueError(f"mode must be realtime or lockstep, got {self.mode!r}")
+        bag_dir = self.get_parameter("bag_dir").value if self.get_parameter("record").value else None
+        self.sim = Simulator(self.params, bag_dir=Path(bag_dir) if bag_dir else None,
+                             clock=lambda: self.get_clock().now().nanoseconds)
+        self.markers = bool(self.get_parameter("markers").value)
+        self.marker_every = max(1, int(self.get_parameter("marker_every").value))
+
+        self.state_pub = self.create_publisher(ArmState, "arm/state", convert.STATE_QOS)
+        self.joint_pub = self.create_publisher(convert.JointState, "joint_states", 10)
+        self.result_pub = self.create_publisher(EpisodeResult, "arm/episode_result", convert.RELIABLE)
+        self.refused_pub = self.create_publisher(String, "arm/refused", convert.RELIABLE)
+        self.marker_pub = self.create_publisher(MarkerArray, "arm/markers", 1) if self.markers else None
+        self.create_subscription(MuscleCommand, "arm/command", self.command_callback, convert.RELIABLE)
+        self.create_service(ResetArm, "arm/reset", self.reset_callback)
+
+        self.latest = None            # realtime: (u, controller, version, fresh)
+        if self.mode == "realtime":
+            rate = float(self.get_parameter("control_rate").value)
+            if not rate > 0:
+                raise ValueError("control_rate must be positive")
+            self.create_timer(1.0 / rate, self.tick_callback)
+        idle = float(self.get_parameter("idle_rate").value)
+        if idle > 0:
+            self.create_timer(1.0 / idle, self.idle_callback)
+        self.get_logger().info(f"arm_sim ready: mode {self.mode}, muscle law {self.params.muscle_law}, "
+                               f"recording to {bag_dir or 'nowhere'}")
+
+    # ---- callbacks ----
+    def reset_callback(self, request, response):
+        target = convert.point_xy(request.target)
+        start_q = None if request.use_default_start else np.asarray(request.q, dtype=float)
+        start_qd = None if request.use_default_start else np.asarray(request.qd, dtype=float)
+        try:
+            report, pre = self.sim.reset(target if np.all(np.isfinite(target)) else None, start_q, start_qd,
+                                         controller=request.controller,
+                                         policy_version=request.policy_version)
+        except ValueError as exc:
+            response.success = False
+            response.message = str(exc)
+            self.get_logger().warning(f"reset refused: {exc}")
+            return response
+        if pre is not None:
+            self.result_pub.publish(convert.result_msg(pre))
+        self.latest = None
+        response.success = True
+        response.message = (f"episode {self.sim.episode_id} towards ({target[0]:.3f}, {target[1]:.3f})"
+                            if self.sim.running else "reset, no episode")
+        response.episode_id = int(self.sim.episode_id)
+        response.state = self._publish(report)
+        return response
+
+    def command_callback(self, msg: MuscleCommand):
+        u, reason = validate_command(msg.excitation)
+        if u is None:
+            return self._refuse(reason)
+        if msg.episode_id and msg.episode_id != self.sim.episode_id:
+            return self._refuse(f"command for episode {msg.episode_id}, running {self.sim.episode_id}")
+        if self.mode == "lockstep":
+            if self.sim.running and msg.episode_id and msg.step != self.sim.step:
+                return self._refuse(f"stale command for step {msg.step}, the arm is at step {self.sim.step}")
+            self._advance(u, msg.controller, msg.policy_version)
+        else:
+            self.latest = (u, msg.controller, msg.policy_version, True)
+
+    def tick_callback(self):
+        if self.latest is None:
+            if self.sim.running:
+                self.sim.missed_deadlines += 1
+            return
+        u, controller, version, fresh = self.latest
+        if self.sim.running and not fresh:
+            self.sim.missed_deadlines += 1
+        self.latest = (u, controller, version, False)
+        self._advance(u, controller, version)
+
+    def idle_callback(self):
+        if not self.sim.running:
+            self._publish(None)
+
+    # ---- helpers ----
+    def _advance(self, u, controller, version):
+        report = self.sim.apply(u, controller, version)
+        self._publish(report)
+        if report.finished is not None:
+            self.result_pub.publish(convert.result_msg(report.finished))
+            self.latest = None
+
+    def _publish(self, report) -> ArmState:
+        stamp = self.get_clock().now().to_msg()
+        msg = convert.arm_state_msg(stamp, self.sim, report)
+        self.state_pub.publish(msg)
+        self.joint_pub.publish(convert.joint_state_msg(stamp, self.sim))
+        if self.marker_pub is not None and (report is None or self.sim.step % self.marker_every == 0
+                                            or report.finished is not None):
+            self.marker_pub.publish(self._markers(stamp))
+        return msg
+
+    def _refuse(self, reason: str):
+        self.sim.refuse(reason)
+        self.get_logger().warning(f"command refused ({self.sim.refused} so far): {reason}",
+                                  throttle_duration_sec=1.0)
+        self.refused_pub.publish(String(data=reason))
+
+    def _markers(self, stamp) -> MarkerArray:
+        q = self.sim.state.q
+        pts = [np.zeros(2), elbow_position(self.params, q)[0], self.sim.hand()]
+        arm = Marker()
+        arm.header.stamp = stamp
+        arm.header.frame_id = "world"
+        arm.ns, arm.id, arm.type, arm.action = "arm", 0, Marker.LINE_STRIP, Marker.ADD
+        arm.scale.x = 0.02
+        arm.color.r, arm.color.g, arm.color.b, arm.color.a = 0.2, 0.5, 0.9, 1.0
+        arm.pose.orientation.w = 1.0
+        arm.points = [convert.point(p) for p in pts]
+        target = Marker()
+        target.header = arm.header
+        target.ns, target.id, target.type = "target", 1, Marker.SPHERE
+        target.pose.orientation.w = 1.0
+        if self.sim.running:
+            target.action = Marker.ADD
+            target.pose.position = convert.point(self.sim.target)
+        else:
+            target.action = Marker.DELETE
+        target.scale.x = target.scale.y = target.scale.z = 2 * self.params.goal_radius
+        target.color.r, target.color.g, target.color.a = 1.0, 0.3, 0.9
+        return MarkerArray(markers=[arm, target])
+
+    def shutdown(self):
+        """Close a running episode's bag (outcome 'aborted')."""
+        summary = self.sim.end_episode("aborted") if self.sim.running else None
+        if summary is not None:
+            self.get_logger().info(f"episode {summary.episode_id} aborted at shutdown; bag closed")
+
+
+def main(args=None):
+    convert.run_node(ArmSimNode, args=args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":
+    main()

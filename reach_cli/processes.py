@@ -1,0 +1,109 @@
+"""Start the project's nodes as child processes (bringup, demo, tests) and stop them cleanly."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+ROOT = Path(__file__).resolve().parent.parent
+NODES = ("arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner")
+
+
+def loopback_env(env: Optional[dict] = None, domain: Optional[int] = None) -> dict:
+    """An environment keeping DDS on this machine (the project's Fast DDS loopback profile)."""
+    env = dict(os.environ if env is None else env)
+    profile = str(ROOT / "config" / "fastdds_loopback.xml")
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile
+    env["FASTDDS_DEFAULT_PROFILES_FILE"] = profile
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    if domain is not None:
+        env["ROS_DOMAIN_ID"] = str(domain)
+    return env
+
+
+def _format_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_format_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return v
+    return repr(v)
+
+
+def node_command(name: str, params: Optional[dict] = None) -> list[str]:
+    """The command line running node `name` with parameter overrides (ros2 run layout if found)."""
+    if name not in NODES:
+        raise ValueError(f"unknown node {name!r} (one of {', '.join(NODES)})")
+    exe = shutil.which(name)
+    cmd = [exe] if exe and Path(exe).parent.name == "adaptive_reach" else [sys.executable, "-m", f"{name}.node"]
+    if params:
+        cmd.append("--ros-args")
+        for k, v in params.items():
+            cmd += ["-p", f"{k}:={_format_value(v)}"]
+    return cmd
+
+
+class NodeProcess:
+    """One node as a child process; its output goes to a log file."""
+
+    def __init__(self, name: str, params: Optional[dict] = None, env: Optional[dict] = None,
+                 log_dir: Optional[Path] = None):
+        self.name = name
+        self.cmd = node_command(name, params)
+        self.log_path = None
+        out = subprocess.DEVNULL
+        if log_dir is not None:
+            Path(log_dir).mkdir(parents=True, exist_ok=True)
+            self.log_path = Path(log_dir) / f"{name}.log"
+            out = open(self.log_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(self.cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        if out is not subprocess.DEVNULL:
+            out.close()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 5.0) -> int:
+        """SIGINT (clean shutdown, bags closed), then SIGTERM, then SIGKILL."""
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            if self.proc.poll() is not None:
+                break
+            try:
+                self.proc.send_signal(sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(timeout=wait)
+            except subprocess.TimeoutExpired:
+                continue
+        return self.proc.wait()
+
+    def kill(self) -> None:
+        """SIGKILL, as a crash would."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+    def log(self) -> str:
+        return self.log_path.read_text(encoding="utf-8", errors="replace") if self.log_path else ""
+
+
+def wait_until(predicate, timeout: float, period: float = 0.01) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(period)
+    return bool(predicate())

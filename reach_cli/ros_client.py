@@ -1,0 +1,178 @@
+"""A client-side node for the command line and the tests: talks to the nodes, spins in a thread."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Callable, Optional
+
+import numpy as np
+
+
+class RosClient:
+    """Reset/command/observe the simulator, send Reach and Adapt goals, publish /goal points.
+
+    Create after rclpy.init(); call close() when done.
+    """
+
+    def __init__(self, name: str = "adaptive_reach_cli"):
+        import rclpy
+        from rclpy.action import ActionClient
+        from std_msgs.msg import String
+        from geometry_msgs.msg import PointStamped
+
+        from adaptive_reach.action import Adapt, Reach
+        from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand, PolicyParameters
+        from adaptive_reach.srv import ResetArm
+        from arm_sim import convert
+
+        self.convert = convert
+        self.node = rclpy.create_node(name)
+        self.states: list = []
+        self.results: list = []
+        self.refusals: list = []
+        self.parameters: list = []
+        self._lock = threading.Lock()
+        self._state_event = threading.Event()
+        self.node.create_subscription(ArmState, "arm/state", self._on_state, convert.STATE_QOS)
+        self.node.create_subscription(EpisodeResult, "arm/episode_result", self._on_result, convert.RELIABLE)
+        self.node.create_subscription(String, "arm/refused", lambda m: self.refusals.append(m.data),
+                                      convert.RELIABLE)
+        self.node.create_subscription(PolicyParameters, "policy/parameters", self.parameters.append,
+                                      convert.RELIABLE)
+        self.command_pub = self.node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
+        self.goal_pub = self.node.create_publisher(PointStamped, "goal", convert.RELIABLE)
+        self.reset_cli = self.node.create_client(ResetArm, "arm/reset")
+        self.reach_policy = ActionClient(self.node, Reach, "xcsf_policy/reach")
+        self.reach_nops = ActionClient(self.node, Reach, "nops_planner/reach")
+        self.adapt_cli = ActionClient(self.node, Adapt, "ceps_tuner/adapt")
+        self.types = {"ResetArm": ResetArm, "Reach": Reach, "Adapt": Adapt, "PointStamped": PointStamped}
+        self.executor = rclpy.executors.SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    # ---- plumbing ----
+    def _spin(self):
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def _on_state(self, msg):
+        with self._lock:
+            self.states.append(msg)
+        self._state_event.set()
+
+    def _on_result(self, msg):
+        with self._lock:
+            self.results.append(msg)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+    @staticmethod
+    def wait(predicate: Callable[[], object], timeout: float, period: float = 0.002):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            v = predicate()
+            if v:
+                return v
+            time.sleep(period)
+        return predicate()
+
+    def wait_for_simulator(self, timeout: float = 20.0) -> bool:
+        ok = self.reset_cli.wait_for_service(timeout_sec=timeout)
+        return bool(ok and self.wait(lambda: self.command_pub.get_subscription_count() > 0, timeout))
+
+    # ---- simulator ----
+    def reset(self, target=(math.nan, math.nan), controller: str = "cli", policy_version: int = 0,
+              timeout: float = 10.0):
+        req = self.types["ResetArm"].Request()
+        req.use_default_start = True
+        req.target = self.convert.point(target)
+        req.controller = controller
+        req.policy_version = int(policy_version)
+        fut = self.reset_cli.call_async(req)
+        if not self.wait(fut.done, timeout):
+            raise TimeoutError("no answer from /arm/reset (is the arm_sim node running?)")
+        return fut.result()
+
+    def command(self, u, controller: str = "cli", policy_version: int = 0, episode_id: int = 0,
+                step: int = 0):
+        self.command_pub.publish(self.convert.command_msg(self.node.get_clock().now().to_msg(), u,
+                                                          controller, policy_version, episode_id, step))
+
+    def lockstep_episode(self, target, commands: np.ndarray, controller: str = "open_loop",
+                         timeout_per_step: float = 2.0):
+        """Drive one lockstep episode with a command sequence (K, 6); returns the EpisodeResult."""
+        res = self.reset(target, controller=controller)
+        if not res.success:
+            raise ValueError(res.message)
+        eid = res.episode_id
+        n_results = len(self.results)
+        for k in range(commands.shape[0]):
+            self.command(commands[k], controller, 0, eid, k)
+            got = self.wait(lambda: len(self.results) > n_results or
+                            (self.states and self.states[-1].episode_id == eid and self.states[-1].step == k + 1),
+                            timeout_per_step)
+            if not got:
+                raise TimeoutError(f"no state for step {k + 1} from the simulator")
+            if len(self.results) > n_results:
+                break
+        if not self.wait(lambda: len(self.results) > n_results, 0.2):
+            # The sequence ended before the episode did: end it by a plain reset.
+            self.reset()
+            self.wait(lambda: len(self.results) > n_results, 5.0)
+        return self.results[-1]
+
+    # ---- actions and goals ----
+    def reach(self, target, controller: str = "policy", time_limit: float = 0.0,
+              feedback: Optional[Callable] = None, timeout: float = 120.0):
+        """Send a Reach goal to the policy or the planner node; returns (accepted, result or message)."""
+        client = self.reach_policy if controller == "policy" else self.reach_nops
+        if not client.wait_for_server(timeout_sec=20.0):
+            raise TimeoutError(f"no {controller} Reach action server")
+        goal = self.types["Reach"].Goal()
+        goal.target = self.convert.point(target)
+        goal.time_limit = float(time_limit)
+        fut = client.send_goal_async(goal, feedback_callback=feedback)
+        if not self.wait(fut.done, 20.0):
+            raise TimeoutError("Reach goal not answered")
+        handle = fut.result()
+        if not handle.accepted:
+            return False, "goal rejected"
+        res_fut = handle.get_result_async()
+        if not self.wait(res_fut.done, timeout):
+            raise TimeoutError("Reach result not received")
+        return True, res_fut.result().result
+
+    def adapt(self, target, iterations: int = 0, time_limit: float = 0.0, method: str = "lceps",
+              feedback: Optional[Callable] = None, timeout: float = 600.0):
+        if not self.adapt_cli.wait_for_server(timeout_sec=20.0):
+            raise TimeoutError("no ceps_tuner Adapt action server")
+        goal = self.types["Adapt"].Goal()
+        goal.target = self.convert.point(target)
+        goal.iterations = int(iterations)
+        goal.time_limit = float(time_limit)
+        goal.method = method
+        fut = self.adapt_cli.send_goal_async(goal, feedback_callback=feedback)
+        if not self.wait(fut.done, 20.0):
+            raise TimeoutError("Adapt goal not answered")
+        handle = fut.result()
+        if not handle.accepted:
+            return False, "goal rejected"
+        res_fut = handle.get_result_async()
+        if not self.wait(res_fut.done, timeout):
+            raise TimeoutError("Adapt result not received")
+        return True, res_fut.result().result
+
+    def publish_goal(self, target, frame: str = "world"):
+        msg = self.types["PointStamped"]()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.header.frame_id = frame
+        msg.point = self.convert.point(target)
+        self.goal_pub.publish(msg)

@@ -1,0 +1,168 @@
+"""Episode bags: round trips of every field, standard readers, cut recordings, repair, refusals."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arm_sim import ArmParams, make_target_sets, rollout
+from arm_sim import bags, task
+
+P = ArmParams()
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    rng = np.random.default_rng(11)
+    res = rollout(P, task.open_loop_policy(rng.uniform(0, 0.2, size=(200, 6))), make_target_sets(P)["L"][:3],
+                  record=True)
+    eps = bags.episodes_from_rollout(P, res, "open_loop", policy_version=4, first_id=7, info={"seed": 11})
+    eps[1].labels = rng.uniform(0, 1, size=eps[1].u.shape)
+    eps[1].labeller = "nops"
+    return eps
+
+
+def test_round_trip_keeps_every_field(tmp_path, episodes):
+    for e in episodes:
+        bags.write_episode(tmp_path / bags.episode_dirname("ep", e.episode_id, e.target), P, e)
+    back = bags.read_episodes(tmp_path)
+    assert len(back) == 3
+    for e, b in zip(episodes, back):
+        assert b.episode_id == e.episode_id and b.controller == "open_loop" and b.policy_version == 4
+        np.testing.assert_array_equal(b.target, e.target)
+        for name in ("q", "qd", "a", "hand", "hand_velocity", "u"):
+            np.testing.assert_array_equal(getattr(b, name), getattr(e, name), err_msg=name)
+        np.testing.assert_allclose(b.t, e.t, atol=1e-9)
+        for name, value in e.result.to_dict().items():
+            assert b.result.to_dict()[name] == value, name
+        assert b.info["seed"] == 11 and b.params() == P and b.complete
+    np.testing.assert_array_equal(back[1].labels, episodes[1].labels)
+    assert back[1].labeller == "nops" and back[0].labels is None
+
+
+def test_bags_open_with_rosbags_anyreader(tmp_path, episodes):
+    from rosbags.highlevel import AnyReader
+    path = bags.write_episode(tmp_path / "one", P, episodes[0])
+    with AnyReader([path]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics["/arm/state"] == "adaptive_reach/msg/ArmState"
+        assert topics["/joint_states"] == "sensor_msgs/msg/JointState"
+        n = 0
+        for conn, t_ns, raw in reader.messages(connections=[c for c in reader.connections
+                                                            if c.topic == "/arm/state"]):
+            msg = reader.deserialize(raw, conn.msgtype)
+            np.testing.assert_array_equal(msg.q, episodes[0].q[msg.step])
+            n += 1
+        assert n == episodes[0].q.shape[0]
+    meta = (path / "metadata.yaml").read_text()
+    assert "storage_identifier: mcap" in meta and "adaptive_reach.info" in meta
+
+
+def test_offline_bags_are_deterministic(tmp_path, episodes):
+    a = bags.write_episode(tmp_path / "a" / "ep", P, episodes[2])
+    b = bags.write_episode(tmp_path / "b" / "ep", P, episodes[2])
+    assert (a / "ep.mcap").read_bytes() == (b / "ep.mcap").read_bytes()
+    assert (a / "metadata.yaml").read_text() == (b / "metadata.yaml").read_text()
+
+
+def test_never_overwrites(tmp_path, episodes):
+    bags.write_episode(tmp_path / "x", P, episodes[0])
+    with pytest.raises(FileExistsError):
+        bags.write_episode(tmp_path / "x", P, episodes[0])
+
+
+KILLED_WRITER = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    sys.path.insert(0, {root!r})
+    from arm_sim import ArmParams, bags
+    p = ArmParams()
+    w = bags.EpisodeBagWriter({path!r}, p, {{"controller": "killed", "episode_id": 5, "target": [0.0, 0.44]}},
+                              flush_every=20)
+    w.info(1000)
+    for k in range(100):
+        w.state(1000 + k * 10_000_000, k, [0.6, 0.7], [k * 0.01, 0.0], [0.1] * 6, [0.3, 0.5], [0.0, 0.0], False)
+        w.command(1000 + k * 10_000_000, k, [0.01 * (k % 7)] * 6, "killed")
+    w.flush()
+    w.state(2_000_000_000, 100, [0.6, 0.7], [1.0, 0.0], [0.1] * 6, [0.3, 0.5], [0.0, 0.0], False)
+    print("ready", flush=True)
+    time.sleep(60)
+""")
+
+
+def test_sigkill_mid_episode_leaves_a_readable_and_repairable_bag(tmp_path):
+    path = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER.format(root=str(ROOT), path=str(path))],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (path / "metadata.yaml").exists()
+    contents = bags.read_bag_file(path / "cut.mcap")
+    assert contents.truncated
+    (ep,) = contents.episodes
+    assert not ep.complete and ep.controller == "killed"
+    assert ep.steps == 99   # 100 flushed states = 99 whole steps (the 100th command has no state)
+    np.testing.assert_allclose(ep.qd[:, 0], np.arange(100) * 0.01, atol=1e-12)
+    assert "cut" in bags.bag_info(path)
+    repaired = bags.repair_bag(path)
+    assert (repaired / "metadata.yaml").exists() and (tmp_path / "cut.orig").exists()
+    fixed = bags.read_bag_file(next(repaired.glob("*.mcap")))
+    assert not fixed.truncated
+    assert fixed.episodes[0].steps == 99
+    from rosbags.highlevel import AnyReader
+    with AnyReader([repaired]) as reader:
+        assert sum(1 for _ in reader.messages()) == contents.topic_counts["/arm/state"] * 2 + \
+            contents.topic_counts["/arm/command"] + 1
+
+
+def _rewrite_info(tmp_path, episodes, **changes):
+    e = episodes[0]
+    path = tmp_path / "src"
+    store_info = {"controller": "x", "episode_id": 1, "target": [0.0, 0.44]}
+    with bags.EpisodeBagWriter(path, P, store_info) as w:
+        w._info.update(changes)
+        w.info(0)
+        w.state(1, 0, e.q[0], e.qd[0], e.a[0], e.hand[0], e.hand_velocity[0], False)
+    return path
+
+
+def test_newer_format_version_refused_with_a_clear_message(tmp_path, episodes):
+    path = _rewrite_info(tmp_path, episodes, format_version=bags.BAG_FORMAT_VERSION + 1)
+    with pytest.raises(bags.BagError, match="newer"):
+        bags.read_episodes(path)
+
+
+def test_foreign_and_corrupt_files_refused(tmp_path, episodes):
+    path = _rewrite_info(tmp_path, episodes, format="somebody.else")
+    with pytest.raises(bags.BagError, match="not an adaptive_reach"):
+        bags.read_episodes(path)
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all")
+    with pytest.raises(bags.BagError, match="not an MCAP"):
+        bags.read_episodes(junk)
+    with pytest.raises(FileNotFoundError):
+        bags.read_episodes(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(bags.BagError, match="no .mcap"):
+        bags.read_episodes(tmp_path / "empty")
+    # Garbage in the middle of a valid bag: the readable part is kept, the rest reported.
+    good = bags.write_episode(tmp_path / "good", P, episodes[0])
+    data = bytearray((good / "good.mcap").read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = b"\xff" * 64
+    (good / "good.mcap").write_bytes(bytes(data))
+    c = bags.read_bag_file(good / "good.mcap")
+    assert c.truncated and c.error
+    json.dumps(c.topic_counts)
