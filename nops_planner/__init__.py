@@ -1,0 +1,1 @@
+"""nops_planner package."""

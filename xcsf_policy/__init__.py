@@ -1,0 +1,1 @@
+"""xcsf_policy package."""
