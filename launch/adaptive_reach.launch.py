@@ -1,0 +1,29 @@
+"""ros2 launch adaptive_reach adaptive_reach.launch.py [mode:=realtime|lockstep] [policy_file:=...]
+
+The four nodes of the live system, as `adaptive-reach bringup` starts them on a pip install: the
+simulator (realtime by default), the NOPS planner, the XCSF policy with the shipped policy, and the CEPS
+tuner in online mode.  launch and launch_ros come with an apt Jazzy install (not from PyPI).
+"""
+
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    mode = LaunchConfiguration("mode")
+    policy_file = LaunchConfiguration("policy_file")
+    bag_dir = LaunchConfiguration("bag_dir")
+    return LaunchDescription([
+        DeclareLaunchArgument("mode", default_value="realtime", description="simulator mode"),
+        DeclareLaunchArgument("policy_file", default_value="policies/pi0.npz", description="policy file"),
+        DeclareLaunchArgument("bag_dir", default_value="bags/live", description="episode bag folder"),
+        Node(package="adaptive_reach", executable="arm_sim", name="arm_sim", output="screen",
+             parameters=[{"mode": mode, "bag_dir": bag_dir}]),
+        Node(package="adaptive_reach", executable="nops_planner", name="nops_planner", output="screen"),
+        Node(package="adaptive_reach", executable="xcsf_policy", name="xcsf_policy", output="screen",
+             parameters=[{"policy_file": policy_file}]),
+        Node(package="adaptive_reach", executable="ceps_tuner", name="ceps_tuner", output="screen",
+             parameters=[{"policy_file": policy_file, "online": True}]),
+    ])
