@@ -33,6 +33,8 @@ class _Active:
     episode_id: int
     target: np.ndarray
     done: Future
+    command: Callable
+    controller: str
     goal_handle: object = None
     started: float = 0.0
     last_step: int = -1
@@ -50,7 +52,8 @@ class ReachServer:
 
     def __init__(self, node, params, controller: str, start: Callable[[np.ndarray], None],
                  command: Callable[[dict], np.ndarray], version: Callable[[], int] = lambda: 0,
-                 on_result: Optional[Callable[[EpisodeResult], None]] = None, goal_topic: bool = True):
+                 on_result: Optional[Callable[[EpisodeResult], None]] = None, goal_topic: bool = True,
+                 action: bool = True, finalize: Optional[Callable[[EpisodeResult], None]] = None):
         self.node = node
         self.params = params
         self.controller = controller
@@ -58,7 +61,9 @@ class ReachServer:
         self._command = command
         self._version = version
         self._on_result = on_result
+        self._finalize = finalize
         self.active: Optional[_Active] = None
+        self.last_state_episode = 0
         self.steps_commanded = 0
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
@@ -66,7 +71,7 @@ class ReachServer:
         node.create_subscription(EpisodeResult, "arm/episode_result", self.result_callback, convert.RELIABLE)
         if goal_topic:
             node.create_subscription(PointStamped, "goal", self.goal_callback, convert.RELIABLE)
-        self.action = ActionServer(node, Reach, f"{node.get_name()}/reach",
+        self.action = None if not action else ActionServer(node, Reach, f"{node.get_name()}/reach",
                                    execute_callback=self.execute_callback,
                                    goal_callback=self.goal_request_callback,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
@@ -100,6 +105,8 @@ class ReachServer:
         res = Reach.Result()
         res.message = message
         if result_msg is not None:
+            if self._finalize is not None:
+                self._finalize(result_msg)
             res.result = result_msg
         res.success = bool(result_msg is not None and result_msg.reached)
         if goal_handle.is_cancel_requested and result_msg is not None and result_msg.outcome == "cancelled":
@@ -111,24 +118,35 @@ class ReachServer:
         return res
 
     # ---- episodes ----
-    async def _run_episode(self, target: np.ndarray, goal_handle):
+    def arm_idle(self) -> bool:
+        """True when no episode runs on the simulator (as far as its last published state says)."""
+        return self.active is None and self.last_state_episode == 0
+
+    async def run_episode(self, target: np.ndarray, command: Callable[[dict], np.ndarray], controller: str,
+                          start: Optional[Callable] = None):
+        """One episode with another command function (e.g. the tuner's check of a candidate)."""
+        return await self._run_episode(target, None, command=command, controller=controller, start=start)
+
+    async def _run_episode(self, target: np.ndarray, goal_handle, command=None, controller=None, start=None):
         if not self.reset_cli.service_is_ready() and not self.reset_cli.wait_for_service(timeout_sec=0.0):
             start = time.monotonic()
             while not self.reset_cli.service_is_ready() and time.monotonic() - start < 5.0:
                 await _sleep(self.node, 0.05)
             if not self.reset_cli.service_is_ready():
                 return None, "the arm_sim node is not running (/arm/reset unavailable)"
-        self._start(target)
+        command = command or self._command
+        controller = controller or self.controller
+        (start or self._start)(target)
         req = ResetArm.Request()
         req.use_default_start = True
         req.target = convert.point(target)
-        req.controller = self.controller
+        req.controller = controller
         req.policy_version = int(self._version())
         done = Future()
         # Claim the episode before the reset answers, so this node's previous episode is known pre-empted.
         previous = self.active
-        pending = _Active(episode_id=-1, target=target, done=done, goal_handle=goal_handle,
-                          started=time.monotonic())
+        pending = _Active(episode_id=-1, target=target, done=done, command=command, controller=controller,
+                          goal_handle=goal_handle, started=time.monotonic())
         self.active = pending
         resp = await self.reset_cli.call_async(req)
         if previous is not None and not previous.done.done():
@@ -147,6 +165,7 @@ class ReachServer:
         return result_msg, message
 
     def state_callback(self, msg: ArmState):
+        self.last_state_episode = int(msg.episode_id)
         act = self.active
         if act is None or act.episode_id < 0 or msg.episode_id != act.episode_id:
             return
@@ -167,9 +186,9 @@ class ReachServer:
             return
         act.last_step = msg.step
         state = convert.state_arrays(msg)
-        u = np.clip(np.asarray(self._command(state), dtype=float), 0.0, 1.0)
+        u = np.clip(np.asarray(act.command(state), dtype=float), 0.0, 1.0)
         self.command_pub.publish(convert.command_msg(self.node.get_clock().now().to_msg(), u,
-                                                     self.controller, self._version(), act.episode_id,
+                                                     act.controller, self._version(), act.episode_id,
                                                      msg.step))
         self.steps_commanded += 1
         if act.goal_handle is not None:

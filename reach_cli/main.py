@@ -12,6 +12,11 @@ import sys
 # name -> (module in reach_cli, one-line help)
 COMMANDS = {
     "demo": ("cmd_demo", "the main job on its embedded default (what `make demo` runs)"),
+    "plan": ("cmd_plan", "closed-loop NOPS to one target in process: plan X Y [--json FILE]"),
+    "demos": ("cmd_demos", "NOPS demonstrations as bags: demos --targets L --out bags/demos_L"),
+    "train": ("cmd_train", "XCSF policy from demonstration bags: train --bags B --out policies/pi0.npz"),
+    "evaluate": ("cmd_evaluate", "episodes of a controller on targets: evaluate --controller policy:F|nops"),
+    "tune": ("cmd_tune", "cross-entropy policy search: tune --method lceps|gceps|lceps-active ..."),
     "bag": ("cmd_bag", "inspect or repair episode bags: bag info|repair BAG"),
 }
 

@@ -1,0 +1,235 @@
+"""The CEPS tuner node: the Adapt action and online LCEPS adaptation to the targets seen on /goal.
+
+Adapt (`/ceps_tuner/adapt`): tune the policy for a target (iterations or time, method); feedback each
+iteration; cancellation between iterations; result = cost before/after, the checked cost and the new
+version.  Online mode (parameter `online`): every target on /goal is queued and, once the policy node's
+episode to it is over, adapted with LCEPS while the policy node keeps controlling.  Candidates are scored
+with batched in-process rollouts on the plant model (ceps_tuner.tuning); an improving candidate is
+checked by one real episode through the simulator, then saved atomically and published on
+/policy/parameters (a sparse update against the running version).  Nothing else touches the running
+policy, so a rejected candidate leaves it as it was.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.node import Node
+from std_msgs.msg import UInt32
+
+from adaptive_reach.action import Adapt
+from adaptive_reach.msg import PolicyParameters
+from arm_sim import convert
+from arm_sim.reach_server import ReachServer, _sleep
+from xcsf_policy.node import default_policy_path
+from xcsf_policy.policy import PolicyFileError, XCSFPolicy
+
+from .cem import CEMSettings
+from .online import OnlineAdapter
+from .tuning import METHODS
+
+
+class CEPSTunerNode(Node):
+    """Thin ROS wrapper of ceps_tuner.online.OnlineAdapter."""
+
+    def __init__(self, **kwargs):
+        super().__init__("ceps_tuner", **kwargs)
+        d = self.declare_parameter
+        d("policy_file", default_policy_path(), ParameterDescriptor(description="the policy the policy node runs"))
+        d("online", True, ParameterDescriptor(description="adapt to every target seen on /goal"))
+        d("method", "lceps", ParameterDescriptor(description="online method: lceps or gceps"))
+        d("iterations", 15, ParameterDescriptor(description="online: CEPS iterations per target"))
+        d("time_limit", 0.0, ParameterDescriptor(description="online: seconds of tuning per target (0 = none)"))
+        d("save_dir", "policies/versions", ParameterDescriptor(description="every accepted version goes here"))
+        d("seed", 0, ParameterDescriptor(description="seed of the tuner's generator"))
+        d("check_episode", True, ParameterDescriptor(description="check candidates by a real episode"))
+        convert.declare_dataclass_parameters(self, CEMSettings, prefix="cem.")
+        cem = convert.dataclass_from_parameters(self, CEMSettings, prefix="cem.")
+        path = self.get_parameter("policy_file").value
+        try:
+            policy = XCSFPolicy.load(path)
+        except PolicyFileError as exc:
+            raise SystemExit(f"ceps_tuner: cannot start: {exc}") from None
+        self.adapter = OnlineAdapter(policy, self.get_parameter("save_dir").value, cem=cem,
+                                     seed=int(self.get_parameter("seed").value))
+        self.check_policy = policy.copy()
+        self.params_pub = self.create_publisher(PolicyParameters, "policy/parameters", convert.RELIABLE)
+        self.create_subscription(UInt32, "policy/version", self.version_callback, convert.LATCHED)
+        self.driver = ReachServer(self, policy.params, "ceps_check", start=lambda t: None,
+                                  command=self.check_command, version=lambda: self.adapter.version + 1,
+                                  goal_topic=False, action=False)
+        self.queue: "queue.Queue[np.ndarray]" = queue.Queue()
+        if self.get_parameter("online").value:
+            self.create_subscription(PointStamped, "goal", self.goal_callback, convert.RELIABLE)
+        self.busy = False
+        self.policy_node_version = None
+        self.action = ActionServer(self, Adapt, "ceps_tuner/adapt", execute_callback=self.execute_callback,
+                                   goal_callback=self.adapt_goal_callback,
+                                   cancel_callback=lambda _: CancelResponse.ACCEPT)
+        self.create_timer(0.2, self.online_callback)
+        self.get_logger().info(f"ceps_tuner ready: {path} version {self.adapter.version}, online "
+                               f"{self.get_parameter('online').value}")
+
+    # ---- helpers ----
+    def check_command(self, state: dict) -> np.ndarray:
+        return self.check_policy.command(state["q"], state["qd"], state["target"])
+
+    def version_callback(self, msg: UInt32):
+        self.policy_node_version = int(msg.data)
+
+    async def _in_thread(self, fn, feedback=None):
+        """Run fn() in a worker thread, awaiting it without blocking the executor."""
+        box = {}
+        th = threading.Thread(target=lambda: box.setdefault("out", _capture(fn)), daemon=True)
+        th.start()
+        while th.is_alive():
+            await _sleep(self, 0.05)
+            if feedback is not None:
+                feedback()
+        out, exc = box["out"]
+        if exc is not None:
+            raise exc
+        return out
+
+    async def _adapt(self, target, method, iterations, time_limit, goal_handle=None):
+        """Propose -> check -> accept -> publish; returns a dict for the result."""
+        target = np.asarray(target, dtype=float)
+        fb_queue: "queue.Queue[tuple]" = queue.Queue()
+        cancel = (lambda: goal_handle.is_cancel_requested) if goal_handle is not None else None
+
+        def progress(it, best, mean, elapsed):
+            fb_queue.put((it, best, mean, elapsed))
+
+        def publish_feedback():
+            while goal_handle is not None and not fb_queue.empty():
+                it, best, mean, elapsed = fb_queue.get()
+                fb = Adapt.Feedback()
+                fb.iteration, fb.best_cost, fb.mean_cost, fb.elapsed = int(it), float(best), float(mean), float(elapsed)
+                goal_handle.publish_feedback(fb)
+
+        self.busy = True
+        try:
+            old_theta = self.adapter.policy.get_param_vector().copy()
+            cand = await self._in_thread(lambda: self.adapter.propose(target, method, iterations, time_limit,
+                                                                      progress=progress, cancel=cancel),
+                                         publish_feedback)
+            publish_feedback()
+            out = {"cost_before": cand.cost_before, "cost_after": cand.cost_after, "cost_checked": math.nan,
+                   "accepted": False, "version": self.adapter.version, "cancelled": cand.cancelled}
+            if cand.cancelled:
+                out["message"] = "cancelled"
+                return out
+            if not cand.improves:
+                out["message"] = (f"rejected: no improvement on the model ({cand.cost_after:+.5f} >= "
+                                  f"{cand.cost_before:+.5f})")
+                return out
+            checked = cand.cost_after
+            if self.get_parameter("check_episode").value:
+                start = time.monotonic()
+                while not self.driver.arm_idle() and time.monotonic() - start < 10.0:
+                    await _sleep(self, 0.05)
+                self.check_policy = self.adapter.policy.copy()
+                self.check_policy.set_param_vector(cand.theta)
+                result, message = await self.driver.run_episode(target, self.check_command, "ceps_check")
+                checked = result.cost if result is not None else math.nan
+                out["cost_checked"] = checked
+            version, message = self.adapter.accept(cand, checked)
+            out["message"] = message
+            if version is not None:
+                idx, values = self.adapter.sparse_update(old_theta)
+                msg = PolicyParameters()
+                msg.header.stamp = self.get_clock().now().to_msg()
+                msg.policy_version = version
+                msg.base_version = version - 1
+                msg.sparse = True
+                msg.indices = idx.tolist()
+                msg.values = values.tolist()
+                msg.source = f"{method} target ({target[0]:.3f}, {target[1]:.3f})"
+                self.params_pub.publish(msg)
+                out.update(accepted=True, version=version)
+            self.get_logger().info(f"adapt ({target[0]:.3f}, {target[1]:.3f}): J {cand.cost_before:+.5f} -> "
+                                   f"{cand.cost_after:+.5f} (checked {checked:+.5f}): {message}")
+            return out
+        finally:
+            self.busy = False
+
+    # ---- Adapt action ----
+    def adapt_goal_callback(self, goal):
+        target, reason = self.driver.check_target(convert.point_xy(goal.target))
+        method = goal.method or "lceps"
+        if target is None or method not in METHODS:
+            self.get_logger().warning(f"Adapt goal refused: {reason or 'unknown method ' + method}")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    async def execute_callback(self, goal_handle):
+        g = goal_handle.request
+        iterations = int(g.iterations)
+        time_limit = float(g.time_limit)
+        if iterations == 0 and time_limit <= 0:
+            iterations = int(self.get_parameter("iterations").value)
+        res = Adapt.Result()
+        try:
+            out = await self._adapt(convert.point_xy(g.target), g.method or "lceps", iterations, time_limit,
+                                    goal_handle)
+        except Exception as exc:  # noqa: BLE001 - reported to the client, the node keeps running
+            res.success, res.message = False, f"{type(exc).__name__}: {exc}"
+            goal_handle.abort()
+            return res
+        res.cost_before, res.cost_after = out["cost_before"], out["cost_after"]
+        res.cost_checked, res.accepted = out["cost_checked"], out["accepted"]
+        res.policy_version, res.message = int(out["version"]), out["message"]
+        res.success = True
+        if out.get("cancelled"):
+            goal_handle.canceled()
+        else:
+            goal_handle.succeed()
+        return res
+
+    # ---- online mode ----
+    def goal_callback(self, msg: PointStamped):
+        target, reason = self.driver.check_target((msg.point.x, msg.point.y))
+        if target is None:
+            return
+        self.queue.put(target)
+
+    def online_callback(self):
+        if self.busy or self.queue.empty() or not self.driver.arm_idle():
+            return
+        target = self.queue.get()
+        self.busy = True
+        self.executor.create_task(self._online(target))
+
+    async def _online(self, target):
+        try:
+            await self._adapt(target, self.get_parameter("method").value,
+                              int(self.get_parameter("iterations").value),
+                              float(self.get_parameter("time_limit").value))
+        except Exception as exc:  # noqa: BLE001 - one bad target must not stop the node
+            self.get_logger().error(f"online adaptation failed: {type(exc).__name__}: {exc}")
+        finally:
+            self.busy = False
+
+
+def _capture(fn):
+    try:
+        return fn(), None
+    except BaseException as exc:  # noqa: BLE001 - re-raised in the awaiting coroutine
+        return None, exc
+
+
+def main(args=None):
+    convert.run_node(CEPSTunerNode, args=args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":
+    main()

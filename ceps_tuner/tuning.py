@@ -1,0 +1,133 @@
+"""CEPS on the XCSF reaching policy: batched model rollouts as the cost, classifier masks for LCEPS.
+
+`PolicyEvaluator` turns a policy and the plant into the callables the searches take:
+    evaluate(thetas (S, D), targets (M, 2)) -> J (S, M): all S x M episodes in one batched rollout,
+        episode (s, m) running theta_s on target m (XCSF predict_with_params: matching once per state,
+        only matched (state, classifier) pairs evaluated);
+    matched(theta (D,), target (2,)) -> w (D,): 1 on the weights of every classifier that matched a
+        state of theta's episode to the target, else 0 (the paper's LCEPS weighting).
+`tune(...)` runs GCEPS, LCEPS or active LCEPS with a budget and returns the tuned policy and a record.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from arm_sim import ArmParams, rollout
+
+from .cem import CEMSettings
+from .search import GCEPS, LCEPS, SearchResult, SearchSettings
+
+METHODS = ("lceps", "gceps", "lceps-active")
+
+
+class PolicyEvaluator:
+    """Scores parameter vectors of an XCSFPolicy with batched in-process rollouts on the plant model."""
+
+    def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000):
+        self.policy = policy
+        self.params = params or policy.params
+        self.max_batch = int(max_batch)
+        self.episodes = 0
+
+    def evaluate(self, thetas: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        thetas = np.asarray(thetas, dtype=float)
+        targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+        s, m = thetas.shape[0], targets.shape[0]
+        out = np.empty((s, m))
+        per = max(1, self.max_batch // m)       # samples per rollout batch
+        for a in range(0, s, per):
+            b = min(s, a + per)
+            n = b - a
+            sample = np.repeat(np.arange(n), m)
+            tg = np.tile(targets, (n, 1))
+            res = rollout(self.params, self.policy.with_samples(thetas[a:b], sample), tg)
+            out[a:b] = res.J.reshape(n, m)
+            self.episodes += n * m
+        return out
+
+    def episode(self, theta: np.ndarray, target: np.ndarray):
+        """One recorded episode of theta on target (RolloutResult)."""
+        return rollout(self.params, self.policy.with_samples(theta[None, :], np.zeros(1, dtype=np.int64)),
+                       np.asarray(target, dtype=float).reshape(1, 2), record=True)
+
+    def matched(self, theta: np.ndarray, target: np.ndarray) -> np.ndarray:
+        res = self.episode(theta, target)
+        self.episodes += 1
+        k = int(res.steps[0])
+        tr = res.trajectories
+        idx = self.policy.matched_classifiers(tr.q[0, :k + 1], tr.qd[0, :k + 1], np.asarray(target))
+        return self.policy.param_weights(idx)
+
+    def costs(self, theta: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """J (M,) of one theta on each target."""
+        return self.evaluate(np.asarray(theta)[None, :], targets)[0]
+
+
+@dataclass
+class TuneRecord:
+    """What a tuning run did: method, budget, per-iteration costs and before/after evaluations."""
+
+    method: str
+    targets: list
+    iterations: int
+    elapsed: float
+    episodes: int
+    stopped_by: str
+    history: list = field(default_factory=list)
+    before: dict = field(default_factory=dict)
+    after: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
+         iterations: int = 0, time_limit: float = 0.0, cem: Optional[CEMSettings] = None,
+         reference_costs: Optional[np.ndarray] = None,
+         progress: Optional[Callable] = None, cancel: Optional[Callable[[], bool]] = None,
+         var0: Optional[np.ndarray] = None) -> tuple[np.ndarray, SearchResult]:
+    """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
+
+    method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
+    Budget: iterations and/or time_limit (seconds); 0 = no limit for that one (one must be set).
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
+    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+    if iterations <= 0 and time_limit <= 0:
+        raise ValueError("give a budget: iterations > 0 or time_limit > 0")
+    cem = cem or CEMSettings()
+    search = SearchSettings(max_iterations=int(max(0, iterations)), time_limit=float(max(0.0, time_limit)),
+                            target_selection="active" if method == "lceps-active" else "sweep")
+    evaluator = PolicyEvaluator(policy)
+    theta0 = policy.get_param_vector().copy()
+    if method == "gceps":
+        result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(
+            evaluator.evaluate, rng, progress=progress, cancel=cancel)
+    else:
+        result = LCEPS(theta0, targets, cem=cem, search=search, var0=var0,
+                       reference_costs=reference_costs).run(
+            evaluator.evaluate, evaluator.matched, rng, progress=progress, cancel=cancel)
+    return result.theta.copy(), result
+
+
+def evaluate_theta(policy, theta: np.ndarray, targets: np.ndarray) -> dict:
+    """Mean/std J, success, per-target J of theta on targets (one batched rollout)."""
+    evaluator = PolicyEvaluator(policy)
+    res = rollout(evaluator.params, policy.with_samples(np.asarray(theta)[None, :],
+                                                        np.zeros(len(targets), dtype=np.int64)),
+                  np.asarray(targets, dtype=float).reshape(-1, 2))
+    return {"J_mean": float(res.J.mean()), "J_std": float(res.J.std()), "success": float(res.reached.mean()),
+            "J": res.J.tolist(), "reached": res.reached.tolist(), "duration": res.duration.tolist()}
+
+
+def timed(fn, *args, **kwargs):
+    t = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t

@@ -1,0 +1,35 @@
+"""adaptive-reach plan X Y [--json FILE]: closed-loop NOPS to one target, in process (no ROS)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def add_arguments(p) -> None:
+    p.add_argument("x", type=float, help="target x (m)")
+    p.add_argument("y", type=float, help="target y (m)")
+    p.add_argument("--json", help="write the episode (commands, hand path, parameters) here")
+    p.add_argument("--replan-every", type=int, default=None, help="re-plan every N control steps")
+
+
+def run(args) -> int:
+    from arm_sim import ArmParams, check_targets
+    from nops_planner.nops import NOPSPlanner
+    from nops_planner.settings import NOPSSettings
+    from reach_cli.common import write_json
+
+    p = ArmParams()
+    target = check_targets(p, np.array([args.x, args.y]))[0]
+    settings = NOPSSettings() if args.replan_every is None else NOPSSettings(replan_every=args.replan_every)
+    res = NOPSPlanner(p, settings).run(target)
+    print(f"NOPS to ({target[0]:.3f}, {target[1]:.3f}): J={res.J:+.6f}  reached={res.reached} "
+          f"(step {res.reach_step})  duration={res.duration:.2f} s  effort={res.effort:.4g}  "
+          f"solve time {res.solve_time_s:.2f} s")
+    if args.json:
+        write_json(args.json, {
+            "target": target, "J": res.J, "reached": res.reached, "reach_step": res.reach_step,
+            "duration": res.duration, "effort": res.effort, "solve_time_s": res.solve_time_s,
+            "commands": res.commands, "hand": res.hand, "planned_durations": res.planned_durations,
+            "params": p.to_dict(), "planner_settings": settings.to_dict()})
+        print(f"wrote {args.json}")
+    return 0

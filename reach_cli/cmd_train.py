@@ -1,0 +1,63 @@
+"""adaptive-reach train --bags bags/demos_L --out policies/pi0.npz [--profile paper] [--iterations N]
+[--seed S] [--dagger ROUNDS]: an XCSF policy from demonstration bags (optionally DAgger rounds)."""
+
+from __future__ import annotations
+
+import time
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--bags", default="bags/demos_L", help="demonstration bags (folder of episode bags)")
+    p.add_argument("--out", default="policies/pi0.npz", help="policy file to write")
+    p.add_argument("--profile", default="default", choices=["default", "paper"],
+                   help="XCSF settings: default (what measures best) or paper (Marin & Sigaud's)")
+    p.add_argument("--iterations", type=int, default=None, help="learning iterations (profile default)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the learner")
+    p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
+                   help="DAgger rounds: the planner relabels the states the policy visits")
+    p.add_argument("--jobs", type=int, default=None, help="relabelling worker processes")
+    p.add_argument("--relabel-out", default=None, help="where relabelled episode bags go")
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from arm_sim import ArmParams, bags
+    from arm_sim.progress import Progress
+    from xcsf_policy.policy import train_policy
+
+    episodes = bags.read_episodes(args.bags, complete_only=True)
+    if not episodes:
+        raise ValueError(f"no complete episodes in {args.bags}")
+    p = episodes[0].params() or ArmParams()
+    rng = np.random.default_rng(args.seed)
+    if args.dagger > 0:
+        from arm_sim.parallel import default_jobs
+        from xcsf_policy.dagger import run_dagger
+        out = run_dagger(p, episodes, rounds=args.dagger, profile=args.profile, iterations=args.iterations,
+                         seed=args.seed, jobs=default_jobs() if args.jobs is None else args.jobs,
+                         relabel_out=args.relabel_out or str(args.out) + ".relabelled")
+        policy = out.policy
+        for r in out.rounds:
+            print(f"  round {r['round']}: success on L {100 * r['success_L']:.0f} %, mean J {r['J_mean_L']:+.5f}, "
+                  f"{r['planner_calls']} planner calls in {r['relabel_time_s']:.1f} s")
+    else:
+        label = f"XCSF training ({args.profile})"
+        bar = {}
+
+        def progress(i, total):
+            if "bar" not in bar:
+                bar["bar"] = Progress(total, label)
+            bar["bar"].update(i)
+
+        t0 = time.perf_counter()
+        policy = train_policy(p, episodes, profile=args.profile, iterations=args.iterations, rng=rng,
+                              progress=progress, provenance={"bags": str(args.bags), "seed": args.seed})
+        if "bar" in bar:
+            bar["bar"].close()
+        policy.provenance["train_time_s"] = time.perf_counter() - t0
+    path = policy.save(args.out)
+    print(f"wrote {path}: {policy.n_classifiers} classifiers, {policy.n_params} parameters, "
+          f"{policy.provenance.get('samples', '?')} samples from {len(episodes)} episodes, "
+          f"trained in {policy.provenance.get('train_time_s', float('nan')):.1f} s")
+    return 0

@@ -1,0 +1,67 @@
+"""adaptive-reach tune --method lceps|gceps|lceps-active --policy FILE --targets A|B|L|T|X,Y
+[--iterations K | --time-limit S] --out FILE [--json FILE]: cross-entropy policy search."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--method", default="lceps", choices=["lceps", "gceps", "lceps-active"])
+    p.add_argument("--policy", default="policies/pi0.npz", help="policy file to start from")
+    p.add_argument("--targets", default="B", help="A, B, L, T or X,Y")
+    p.add_argument("--iterations", type=int, default=0, help="CEPS iterations (0: use --time-limit)")
+    p.add_argument("--time-limit", type=float, default=0.0, help="tuning wall time in seconds")
+    p.add_argument("--out", required=True, help="tuned policy file")
+    p.add_argument("--json", help="cost per iteration with elapsed time, before/after evaluations")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--samples", type=int, default=None, help="samples per iteration (paper: 100)")
+
+
+def run(args) -> int:
+    from arm_sim import make_target_sets, parse_targets
+    from ceps_tuner.cem import CEMSettings
+    from ceps_tuner.tuning import evaluate_theta, tune
+    from reach_cli.common import write_json
+    from xcsf_policy.policy import XCSFPolicy
+
+    if args.iterations <= 0 and args.time_limit <= 0:
+        args.iterations = 20
+    policy = XCSFPolicy.load(args.policy)
+    p = policy.params
+    name, targets = parse_targets(p, args.targets)
+    L = make_target_sets(p)["L"]
+    cem = CEMSettings() if args.samples is None else CEMSettings(n_samples=args.samples)
+    theta0 = policy.get_param_vector().copy()
+    before = {"targets": evaluate_theta(policy, theta0, targets), "L": evaluate_theta(policy, theta0, L)}
+    print(f"tune {args.method} on {name}: before J = {before['targets']['J_mean']:+.5f} on {name}, "
+          f"{before['L']['J_mean']:+.5f} on L")
+
+    def progress(it, best, mean, elapsed):
+        print(f"  iteration {it + 1}: best {best:+.5f}  mean {mean:+.5f}  ({elapsed:.1f} s)", flush=True)
+
+    t0 = time.perf_counter()
+    theta, result = tune(policy, args.method, targets, np.random.default_rng(args.seed),
+                         iterations=args.iterations, time_limit=args.time_limit, cem=cem, progress=progress)
+    elapsed = time.perf_counter() - t0
+    after = {"targets": evaluate_theta(policy, theta, targets), "L": evaluate_theta(policy, theta, L)}
+    tuned = policy.copy()
+    tuned.set_param_vector(theta)
+    tuned.version = policy.version + 1
+    tuned.provenance = {**policy.provenance, "tuned": {"method": args.method, "targets": name,
+                                                       "iterations": result.iterations, "seed": args.seed,
+                                                       "elapsed_s": elapsed, "from": str(args.policy)}}
+    tuned.save(args.out)
+    print(f"after: J = {after['targets']['J_mean']:+.5f} on {name}, {after['L']['J_mean']:+.5f} on L; "
+          f"{result.iterations} iterations, {result.total_episodes} episodes in {elapsed:.1f} s -> {args.out}")
+    if args.json:
+        write_json(args.json, {
+            "method": args.method, "targets": name, "policy": args.policy, "out": args.out,
+            "iterations": [{"iteration": r.iteration, "best_cost": r.best_cost, "mean_cost": r.mean_cost,
+                            "mean_policy_cost": r.mean_policy_cost, "target": r.target, "elapsed": r.elapsed,
+                            "episodes": r.total_episodes} for r in result.history],
+            "before": before, "after": after, "elapsed_s": elapsed, "cem": cem.to_dict()})
+        print(f"wrote {args.json}")
+    return 0

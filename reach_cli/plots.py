@@ -1,0 +1,134 @@
+"""PNG figures: performance maps over the workspace (the paper's Fig. 3/6), paths and speed profiles,
+cost against computation (Fig. 7).  matplotlib with the Agg backend (no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def performance_map(p, targets: np.ndarray, values: np.ndarray, path, title: str,
+                    learning: Optional[np.ndarray] = None, relative: bool = False,
+                    label: str = "J (lower is better)") -> Path:
+    """Values at targets interpolated over the workspace; learning targets white circles, start a star."""
+    from scipy.interpolate import griddata
+    from arm_sim.plant import reachable
+
+    plt = _plt()
+    targets = np.asarray(targets, dtype=float)
+    values = np.asarray(values, dtype=float)
+    xs = np.linspace(-0.65, 0.65, 261)
+    ys = np.linspace(-0.05, 0.65, 141)
+    gx, gy = np.meshgrid(xs, ys)
+    grid = griddata(targets, values, (gx, gy), method="linear")
+    mask = ~reachable(p, np.stack([gx, gy], axis=-1).reshape(-1, 2)).reshape(gx.shape)
+    grid = np.ma.array(grid, mask=mask | ~np.isfinite(grid))
+    fig, ax = plt.subplots(figsize=(7.5, 4.6), dpi=110)
+    if relative:
+        lim = float(np.nanmax(np.abs(values))) or 1e-9
+        im = ax.pcolormesh(gx, gy, grid, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="auto")
+    else:
+        im = ax.pcolormesh(gx, gy, grid, cmap="viridis", shading="auto")
+    fig.colorbar(im, ax=ax, label=label)
+    ax.scatter(targets[:, 0], targets[:, 1], s=4, c="k", alpha=0.3)
+    if learning is not None:
+        ax.scatter(learning[:, 0], learning[:, 1], s=28, facecolors="none", edgecolors="white", linewidths=1.2,
+                   label="learning targets L")
+    ax.plot([p.start_xy[0]], [p.start_xy[1]], marker="*", ms=16, color="gold", mec="k", label="start")
+    ax.plot([0], [0], marker="o", color="k", ms=5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def paths_and_speeds(p, runs: Sequence[tuple[str, list]], path, title: str) -> Path:
+    """Hand paths (left) and hand speed profiles (right) for a few targets, one style per controller.
+
+    runs: [(controller name, [episode dicts with 'hand' (K+1, 2) and 'target'])].
+    """
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.3), dpi=110)
+    styles = ["-", "--", ":", "-."]
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for s, (name, eps) in enumerate(runs):
+        for i, e in enumerate(eps):
+            h = np.asarray(e["hand"], dtype=float)
+            c = colors[i % len(colors)]
+            a1.plot(h[:, 0], h[:, 1], styles[s % 4], color=c, lw=1.4, label=name if i == 0 else None)
+            a1.plot(*e["target"], "o", color=c, ms=5)
+            v = np.linalg.norm(np.diff(h, axis=0), axis=1) / p.dt_control
+            a2.plot(np.arange(1, len(h)) * p.dt_control, v, styles[s % 4], color=c, lw=1.2,
+                    label=name if i == 0 else None)
+    a1.plot([p.start_xy[0]], [p.start_xy[1]], "*", ms=14, color="gold", mec="k")
+    a1.set_aspect("equal")
+    a1.set_xlabel("x (m)")
+    a1.set_ylabel("y (m)")
+    a1.set_title("hand paths")
+    a1.legend(fontsize=8)
+    a2.set_xlabel("time (s)")
+    a2.set_ylabel("hand speed (m/s)")
+    a2.set_title("speed profiles")
+    a2.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def cost_vs_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path, title: str,
+                 reference: Optional[tuple[str, float]] = None, ylabel: str = "mean J") -> Path:
+    """Cost against computation time (s) for several methods, with an optional reference line."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.3), dpi=110)
+    for name, t, y in curves:
+        ax.plot(t, y, lw=1.5, label=name)
+    if reference is not None:
+        ax.axhline(reference[1], color="k", ls="--", lw=1, label=reference[0])
+    ax.set_xlabel("computation time (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def bar_rounds(rounds: Sequence[int], series: Sequence[tuple[str, Sequence[float]]], path, title: str,
+               ylabel: str) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    for name, ys in series:
+        ax.plot(rounds, ys, marker="o", label=name)
+    ax.set_xlabel("DAgger round")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,164 @@
+"""The XCSF reaching policy: features, default action, parameter vector, files, runtime updates."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from arm_sim import ArmParams, bags, make_target_sets, rollout, start_state, task
+from xcsf_policy.policy import (Features, PolicyFileError, PolicySettings, XCSFPolicy, samples_from_episodes,
+                                train_policy, workspace_box)
+from xcsf_policy.runtime import PolicyRuntime
+from xcsf_policy.xcsf import XCSFParams
+
+P = ArmParams()
+
+
+@pytest.fixture(scope="module")
+def demo_episodes():
+    rng = np.random.default_rng(3)
+    sets = make_target_sets(P)
+    res = rollout(P, task.open_loop_policy(rng.uniform(0, 0.05, size=(60, 6))), sets["L"][:6], record=True,
+                  max_steps=60)
+    return bags.episodes_from_rollout(P, res, "open_loop")
+
+
+@pytest.fixture(scope="module")
+def policy(demo_episodes):
+    return train_policy(P, demo_episodes, iterations=4000, rng=np.random.default_rng(0),
+                        xcsf_params=XCSFParams(max_population=60))
+
+
+def test_features_normalise_by_the_workspace_and_velocity_bound():
+    centre, half = workspace_box(P)
+    assert np.all(half > 0.3)
+    f = Features(P, PolicySettings(velocity_bound=10.0))
+    s = start_state(P, 1)
+    x = f(s.q, np.array([[5.0, -10.0]]), np.array([[0.0, 0.44]]))
+    np.testing.assert_allclose(x[0, 2:4], (np.array(P.start_xy) - centre) / half, atol=1e-12)
+    np.testing.assert_allclose(x[0, 0:2], (np.array([0.0, 0.44]) - centre) / half, atol=1e-12)
+    np.testing.assert_allclose(x[0, 4:6], [0.5, -1.0], atol=1e-12)
+    grid = make_target_sets(P)["T"]
+    xt = f(np.zeros((len(grid), 2)), np.zeros((len(grid), 2)), grid)
+    assert np.all(np.abs(xt[:, 0:2]) <= 1.0 + 1e-9)
+
+
+def test_samples_pair_each_state_with_its_command_or_label(demo_episodes):
+    X, Y = samples_from_episodes(P, PolicySettings(), demo_episodes)
+    assert X.shape == (sum(e.steps for e in demo_episodes), 6) and Y.shape == X.shape
+    np.testing.assert_array_equal(Y[:demo_episodes[0].steps], demo_episodes[0].u)
+    labelled = bags.Episode(**{**demo_episodes[0].__dict__, "labels": np.full_like(demo_episodes[0].u, 0.3)})
+    _, Y2 = samples_from_episodes(P, PolicySettings(), [labelled])
+    np.testing.assert_array_equal(Y2, 0.3)
+
+
+def test_policy_acts_in_the_unit_box_with_a_zero_default_action(policy):
+    s = start_state(P, 4)
+    u = policy.act(s, np.tile([0.0, 0.44], (4, 1)))
+    assert u.shape == (4, 6) and np.all((u >= 0) & (u <= 1))
+    # Far outside anything seen in training nothing matches: the default action is zero.
+    far = s._replace(qd=np.full((4, 2), 5000.0))
+    np.testing.assert_array_equal(policy.act(far, np.tile([0.0, 0.44], (4, 1))), 0.0)
+
+
+def test_save_load_round_trip_gives_identical_predictions(tmp_path, policy):
+    path = policy.save(tmp_path / "p.npz")
+    back = XCSFPolicy.load(path)
+    s = start_state(P, 1)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q = s.q + rng.normal(0, 0.1, size=(1, 2))
+        qd = rng.normal(0, 1.0, size=(1, 2))
+        t = np.array([0.0, 0.44]) + rng.normal(0, 0.05, 2)
+        np.testing.assert_array_equal(back.command(q[0], qd[0], t), policy.command(q[0], qd[0], t))
+    assert back.version == policy.version and back.provenance == policy.provenance
+    assert back.params == P and back.n_params == policy.n_params
+    with np.load(path, allow_pickle=False) as data:
+        assert str(data["format"]) == "adaptive_reach.xcsf_policy"
+        json.loads(str(data["meta"]))
+
+
+def test_corrupt_foreign_and_newer_policy_files_refused(tmp_path, policy):
+    with pytest.raises(PolicyFileError, match="no such"):
+        XCSFPolicy.load(tmp_path / "missing.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file")
+    with pytest.raises(PolicyFileError, match="not a readable"):
+        XCSFPolicy.load(junk)
+    good = policy.save(tmp_path / "good.npz")
+    data = bytearray(good.read_bytes())
+    (tmp_path / "cut.npz").write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(PolicyFileError):
+        XCSFPolicy.load(tmp_path / "cut.npz")
+    foreign = tmp_path / "foreign.npz"
+    np.savez(foreign, format=np.array("something.else"), x=np.zeros(3))
+    with pytest.raises(PolicyFileError, match="not an adaptive_reach policy"):
+        XCSFPolicy.load(foreign)
+    arrays = policy.to_arrays()
+    arrays["format_version"] = np.array(99)
+    np.savez(tmp_path / "newer.npz", **arrays)
+    with pytest.raises(PolicyFileError, match="newer"):
+        XCSFPolicy.load(tmp_path / "newer.npz")
+    arrays = policy.to_arrays()
+    arrays["xcsf.weights"] = arrays["xcsf.weights"][:-1]
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(PolicyFileError, match="invalid"):
+        XCSFPolicy.load(tmp_path / "bad.npz")
+    # Object arrays would need pickle: refused, never unpickled.
+    with zipfile.ZipFile(tmp_path / "pickled.npz", "w") as z:
+        import io
+        buf = io.BytesIO()
+        np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+        z.writestr("format.npy", buf.getvalue())
+    with pytest.raises(PolicyFileError):
+        XCSFPolicy.load(tmp_path / "pickled.npz")
+
+
+def test_atomic_save_leaves_no_partial_file(tmp_path, policy, monkeypatch):
+    target = tmp_path / "pol.npz"
+    policy.save(target)
+    before = target.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", boom)
+    with pytest.raises(OSError):
+        policy.save(target)
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["pol.npz"]
+
+
+def test_param_vector_and_sampled_rollouts(policy):
+    theta = policy.get_param_vector().copy()
+    assert theta.shape == (policy.n_classifiers * 42,)
+    targets = make_target_sets(P)["L"][:4]
+    base = rollout(P, policy, targets)
+    thetas = np.stack([theta, theta + 0.05])
+    same = rollout(P, policy.with_samples(thetas, np.zeros(4, dtype=np.int64)), targets)
+    np.testing.assert_allclose(same.J, base.J, rtol=1e-12, atol=1e-15)
+    s = start_state(P, 1)
+    idx = policy.matched_classifiers(s.q, s.qd, np.array([0.0, 0.44]))
+    w = policy.param_weights(idx)
+    assert w.sum() == 42 * len(idx)
+
+
+def test_runtime_stages_and_applies_updates_atomically(policy):
+    pol = policy.copy()
+    rt = PolicyRuntime(pol)
+    theta = pol.get_param_vector().copy()
+    n = pol.n_params
+    assert rt.stage(pol.version, pol.version, False, theta, [], [])[0] is False           # not newer
+    assert "values" in rt.stage(5, pol.version, False, np.zeros(n - 1), [], [])[1]
+    assert "NaN" in rt.stage(5, pol.version, False, np.full(n, np.nan), [], [])[1]
+    assert "indices" in rt.stage(5, pol.version, True, [], np.array([n + 3]), np.array([1.0]))[1]
+    assert "computed from" in rt.stage(5, pol.version + 7, True, [], np.array([0]), np.array([1.0]))[1]
+    ok, _ = rt.stage(pol.version + 1, pol.version, True, [], np.array([0, 5]), np.array([0.7, -0.2]))
+    assert ok
+    np.testing.assert_array_equal(pol.get_param_vector(), theta)     # staged, not applied yet
+    v0 = pol.version
+    assert rt.apply_pending() and rt.version == v0 + 1 and not rt.apply_pending()
+    new = pol.get_param_vector()
+    assert new[0] == 0.7 and new[5] == -0.2
+    np.testing.assert_array_equal(np.delete(new, [0, 5]), np.delete(theta, [0, 5]))

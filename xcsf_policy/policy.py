@@ -1,0 +1,297 @@
+"""The XCSF reaching policy: input features, default action, parameter vector, policy files, training.
+
+Notation: a state (arm_sim.PlantState, batch B) and a target (B, 2) give the input
+    x = ((x*, y*) - c) / h, ((x, y) - c) / h, qd / v_bound          (B, 6)
+with c, h the centre and half-size of the reachable workspace's bounding box (targets and hand) and
+v_bound the joint-velocity bound (rad/s).  The output is the XCSF prediction clipped to [0, 1]^6; where
+no classifier matches, the default action is zero (no excitation).
+
+Policy files (.npz, read with allow_pickle=False): `format` = "adaptive_reach.xcsf_policy",
+`format_version`, `meta` (JSON: plant parameters, policy settings, version, provenance) and the XCSF
+population as `xcsf.<key>` arrays.  Writes are atomic (temporary file + rename).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import numpy as np
+
+from arm_sim import ArmParams, PlantState, hand_position
+from arm_sim.plant import hand_velocity
+
+from .xcsf import XCSF, XCSFParams
+
+POLICY_FORMAT = "adaptive_reach.xcsf_policy"
+POLICY_FORMAT_VERSION = 1
+
+
+class PolicyFileError(ValueError):
+    """A policy file that cannot be used: missing, corrupt, foreign or from a newer version."""
+
+
+def _field(default, description, unit="", low=None, high=None):
+    return field(default=default, metadata={"description": description, "unit": unit, "low": low,
+                                            "high": high})
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    """How states become XCSF inputs."""
+
+    velocity_bound: float = _field(100.0, "joint-velocity normalisation bound (the paper: 100)", "rad/s",
+                                   1e-3, 1e4)
+    workspace_margin: float = _field(0.0, "extra margin around the workspace box before normalising", "m",
+                                     0.0, 1.0)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            lo, hi = f.metadata["low"], f.metadata["high"]
+            if not np.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise ValueError(f"PolicySettings.{f.name}={v!r} outside [{lo}, {hi}]")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "PolicySettings":
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown PolicySettings keys: {unknown}")
+        return cls(**d)
+
+
+def workspace_box(p: ArmParams, n: int = 181) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (2,), half-size (2,)) of the bounding box of the hand positions over the joint ranges."""
+    q1 = np.linspace(p.q_min[0], p.q_max[0], n)
+    q2 = np.linspace(p.q_min[1], p.q_max[1], n)
+    xy = hand_position(p, np.stack(np.meshgrid(q1, q2), axis=-1).reshape(-1, 2))
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    return (lo + hi) / 2, (hi - lo) / 2
+
+
+class Features:
+    """The state -> XCSF input map (see the module docstring)."""
+
+    def __init__(self, params: ArmParams, settings: PolicySettings):
+        self.params = params
+        self.settings = settings
+        centre, half = workspace_box(params)
+        self.centre = centre
+        self.half = half + settings.workspace_margin
+
+    def __call__(self, q: np.ndarray, qd: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Inputs (B, 6) from joint angles q (B, 2), velocities qd (B, 2) and targets (B, 2)."""
+        x = np.empty((q.shape[0], 6))
+        x[:, 0:2] = (target - self.centre) / self.half
+        x[:, 2:4] = (hand_position(self.params, q) - self.centre) / self.half
+        x[:, 4:6] = qd / self.settings.velocity_bound
+        return x
+
+
+class XCSFPolicy:
+    """A reactive policy (state, target) -> u in [0, 1]^6 backed by an XCSF population.
+
+    Usable directly as an arm_sim rollout policy: policy(state, target, rows, k) -> (B, 6).
+    """
+
+    def __init__(self, model: XCSF, params: ArmParams, settings: Optional[PolicySettings] = None,
+                 version: int = 0, provenance: Optional[dict] = None):
+        if model.n_in != 6 or model.n_out != 6:
+            raise ValueError(f"the policy needs an XCSF with 6 inputs and 6 outputs, got "
+                             f"{model.n_in} -> {model.n_out}")
+        self.model = model
+        self.params = params
+        self.settings = settings or PolicySettings()
+        self.features = Features(params, self.settings)
+        self.version = int(version)
+        self.provenance = dict(provenance or {})
+
+    # ---- acting ----
+    def inputs(self, state: PlantState, target: np.ndarray) -> np.ndarray:
+        return self.features(state.q, state.qd, np.broadcast_to(target, (state.batch, 2)))
+
+    def act(self, state: PlantState, target: np.ndarray) -> np.ndarray:
+        """Commands (B, 6) in [0, 1]; zeros (the default action) where no classifier matches."""
+        return np.clip(self.model.predict(self.inputs(state, target)), 0.0, 1.0)
+
+    def __call__(self, state: PlantState, target: np.ndarray, rows: np.ndarray, k: int) -> np.ndarray:
+        return self.act(state, target)
+
+    def command(self, q, qd, target) -> np.ndarray:
+        """One command (6,) from q (2,), qd (2,), target (2,) (the node's per-step call)."""
+        x = self.features(np.asarray(q, dtype=float)[None], np.asarray(qd, dtype=float)[None],
+                          np.asarray(target, dtype=float)[None])
+        return np.clip(self.model.predict(x[0]), 0.0, 1.0)
+
+    def with_samples(self, thetas: np.ndarray, sample_of_episode: np.ndarray) -> Callable:
+        """A rollout policy where episode b uses theta = thetas[sample_of_episode[b]] (CEPS batches)."""
+        thetas = np.ascontiguousarray(thetas, dtype=float)
+        sample_of_episode = np.asarray(sample_of_episode, dtype=np.int64)
+
+        def policy(state, target, rows, k):
+            x = self.inputs(state, target)
+            return np.clip(self.model.predict_with_params(x, thetas, sample_of_episode[rows]), 0.0, 1.0)
+
+        return policy
+
+    # ---- parameters (CEPS) ----
+    def get_param_vector(self) -> np.ndarray:
+        return self.model.get_param_vector()
+
+    def set_param_vector(self, theta) -> None:
+        self.model.set_param_vector(theta)
+
+    def param_slices(self) -> list:
+        return self.model.param_slices()
+
+    @property
+    def n_params(self) -> int:
+        return int(self.model.n_params)
+
+    @property
+    def n_classifiers(self) -> int:
+        return int(self.model.n_active)
+
+    def matched_classifiers(self, q: np.ndarray, qd: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Indices of the classifiers matching any of the states q, qd (T, 2) for target(s) (T, 2) or (2,)."""
+        ok = np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(qd), axis=1)
+        x = self.features(q[ok], qd[ok], np.broadcast_to(target, q.shape)[ok])
+        return self.model.matched_classifiers(x)
+
+    def param_weights(self, classifiers: Sequence[int]) -> np.ndarray:
+        """w (n_params,) = 1 on the parameters of the given classifiers, else 0 (LCEPS)."""
+        w = np.zeros(self.n_params)
+        size = self.model.n_out * (self.model.n_in + 1)
+        for i in classifiers:
+            w[int(i) * size:(int(i) + 1) * size] = 1.0
+        return w
+
+    # ---- files ----
+    def to_arrays(self) -> dict:
+        meta = {"params": self.params.to_dict(), "settings": self.settings.to_dict(),
+                "version": self.version, "provenance": self.provenance}
+        out = {"format": np.array(POLICY_FORMAT), "format_version": np.array(POLICY_FORMAT_VERSION),
+               "meta": np.array(json.dumps(meta, sort_keys=True))}
+        for k, v in self.model.to_dict().items():
+            out["xcsf." + k] = np.asarray(v)
+        return out
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the policy atomically (temporary file in the same folder, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **self.to_arrays())
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, rng: Optional[np.random.Generator] = None) -> "XCSFPolicy":
+        """Read a policy file; PolicyFileError with the reason if it is missing, corrupt or foreign."""
+        path = Path(path)
+        if not path.is_file():
+            raise PolicyFileError(f"{path}: no such policy file")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+            raise PolicyFileError(f"{path}: not a readable policy file ({type(exc).__name__}: {exc})") from None
+        return cls.from_arrays(arrays, str(path), rng)
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, Any], where: str = "policy",
+                    rng: Optional[np.random.Generator] = None) -> "XCSFPolicy":
+        fmt = str(arrays.get("format", ""))
+        if fmt != POLICY_FORMAT:
+            raise PolicyFileError(f"{where}: not an adaptive_reach policy (format {fmt!r})")
+        try:
+            version = int(arrays["format_version"])
+            meta = json.loads(str(arrays["meta"]))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise PolicyFileError(f"{where}: damaged header ({exc})") from None
+        if version > POLICY_FORMAT_VERSION:
+            raise PolicyFileError(f"{where}: policy format version {version} is newer than this software "
+                                  f"reads ({POLICY_FORMAT_VERSION}); update adaptive_reach")
+        try:
+            params = ArmParams.from_dict(meta["params"])
+            settings = PolicySettings.from_dict(meta["settings"])
+            model = XCSF.from_dict({k[5:]: v for k, v in arrays.items() if k.startswith("xcsf.")}, rng)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise PolicyFileError(f"{where}: invalid policy contents ({exc})") from None
+        return cls(model, params, settings, version=int(meta.get("version", 0)),
+                   provenance=meta.get("provenance", {}))
+
+    def copy(self) -> "XCSFPolicy":
+        return XCSFPolicy.from_arrays(self.to_arrays())
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training from episodes
+# ---------------------------------------------------------------------------------------------------
+def samples_from_episodes(params: ArmParams, settings: PolicySettings, episodes) -> tuple[np.ndarray, np.ndarray]:
+    """(X (S, 6), Y (S, 6)): the policy input at each state k < K and the command to imitate there.
+
+    The command is the episode's label (a planner's command at a state someone else visited) when
+    the episode has labels, else the command applied (the demonstrator's own).
+    """
+    feats = Features(params, settings)
+    xs, ys = [], []
+    for e in episodes:
+        k = e.steps if e.labels is None else min(e.steps, e.labels.shape[0])
+        if k == 0:
+            continue
+        y = e.u[:k] if e.labels is None else e.labels[:k]
+        xs.append(feats(e.q[:k], e.qd[:k], np.broadcast_to(e.target, (k, 2))))
+        ys.append(y)
+    if not xs:
+        raise ValueError("no samples: the episodes hold no control steps")
+    return np.concatenate(xs), np.clip(np.concatenate(ys), 0.0, 1.0)
+
+
+PROFILES = {
+    "default": dict(iterations=200_000),
+    "paper": dict(iterations=1_000_000),
+}
+
+
+def xcsf_params_for(profile: str) -> XCSFParams:
+    if profile == "paper":
+        return XCSFParams.paper()
+    if profile == "default":
+        return XCSFParams.default()
+    raise ValueError(f"unknown training profile {profile!r} (default, paper)")
+
+
+def train_policy(params: ArmParams, episodes, profile: str = "default", iterations: Optional[int] = None,
+                 rng: Optional[np.random.Generator] = None, settings: Optional[PolicySettings] = None,
+                 progress: Optional[Callable[[int, int], None]] = None,
+                 xcsf_params: Optional[XCSFParams] = None, provenance: Optional[dict] = None) -> XCSFPolicy:
+    """Train a fresh XCSF policy on the (state, command) pairs of the episodes."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    settings = settings or PolicySettings()
+    X, Y = samples_from_episodes(params, settings, episodes)
+    xp = xcsf_params or xcsf_params_for(profile)
+    iters = PROFILES[profile]["iterations"] if iterations is None else int(iterations)
+    model = XCSF(xp, 6, 6, rng)
+    model.fit(X, Y, iters, rng=rng, progress=progress)
+    prov = {"profile": profile, "iterations": iters, "samples": int(X.shape[0]),
+            "episodes": len(episodes), **(provenance or {})}
+    return XCSFPolicy(model, params, settings, version=1, provenance=prov)
