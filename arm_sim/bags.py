@@ -295,6 +295,8 @@ class BagContents:
 
 def find_bag_files(path: str | os.PathLike) -> list[Path]:
     """The .mcap files of a bag folder, a bare .mcap file, or a directory of bag folders (sorted)."""
+    if not str(path):
+        raise FileNotFoundError("no bag path given (the episode was not recorded)")
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no bag at {path}")
@@ -417,11 +419,13 @@ def _assemble(msgs, path: Path) -> list[Episode]:
         t = np.array([(ts - st[0][0]) * 1e-9 for ts, _ in st])
         c = sorted(cmds.get(eid, []), key=lambda m: m.step)
         n_states = len(st)
-        c = [m for m in c if m.step < n_states - 1]
-        u = np.array([np.asarray(m.excitation, dtype=float) for m in c]).reshape(-1, 6)
-        # A cut recording can hold a last command without its resulting state: keep whole steps only.
-        k = min(u.shape[0], n_states - 1)
         lab = sorted(labels.get(eid, []), key=lambda m: m.step)
+        # A relabelled episode pairs every (visited) state with a label; a trajectory's last state has
+        # no command, and a cut recording can hold a command without its resulting state: whole steps only.
+        last = n_states if lab else n_states - 1
+        c = [m for m in c if m.step < last]
+        u = np.array([np.asarray(m.excitation, dtype=float) for m in c]).reshape(-1, 6)
+        k = min(u.shape[0], last)
         lab_u = None
         labeller = info.get("labeller", "")
         if lab:

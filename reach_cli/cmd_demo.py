@@ -1,7 +1,9 @@
-"""adaptive-reach demo: what exists of the main job, run end to end.
+"""adaptive-reach demo: what exists of the main job, run end to end over ROS.
 
-Brings up the simulator node (lockstep), drives one episode over ROS with an open-loop command
-sequence, records it to a bag under bags/demo/ and prints the episode summary and the bag's info.
+Brings up the simulator (lockstep), the NOPS planner and the XCSF policy nodes as child processes,
+reaches A and B with the planner and a few learning targets with the shipped policy, all over ROS topics
+and actions, records every episode to bags under bags/demo/, and prints a table of the episodes, the
+policy's cost per trajectory against the planner's, and one bag's listing.
 """
 
 from __future__ import annotations
@@ -15,49 +17,67 @@ import numpy as np
 
 def add_arguments(p) -> None:
     p.add_argument("--bag-dir", default="bags/demo", help="where the demo's episode bags go")
-    p.add_argument("--target", default="-0.05,0.45", help="target 'X,Y' in m")
-
-
-def open_loop_sequence(steps: int = 60) -> np.ndarray:
-    """A hand-made burst: shoulder and elbow flexors, then their extensors as a brake (K, 6)."""
-    u = np.zeros((steps, 6))
-    u[:12, 0], u[:12, 2] = 0.10, 0.05
-    u[12:24, 1], u[12:24, 3] = 0.12, 0.06
-    return u
+    p.add_argument("--policy", default="policies/pi0.npz", help="policy file for the policy node")
+    p.add_argument("--policy-targets", type=int, default=5, help="learning targets reached by the policy")
 
 
 def run(args) -> int:
-    from arm_sim import ArmParams, parse_targets
-    from arm_sim import bags
+    import rclpy
+
+    from arm_sim import ArmParams, bags, make_target_sets
     from reach_cli.processes import NodeProcess, loopback_env
+    from reach_cli.ros_client import RosClient
 
     p = ArmParams()
-    _, target = parse_targets(p, args.target)
-    bag_dir = Path(args.bag_dir).resolve()
-    print(f"[demo 1/3] starting the arm_sim node (lockstep, recording to {bag_dir})", flush=True)
-    import rclpy
+    sets = make_target_sets(p)
+    bag_dir = Path(args.bag_dir).resolve() / time.strftime("%Y%m%d_%H%M%S")
     env = loopback_env()
-    sim = NodeProcess("arm_sim", {"mode": "lockstep", "bag_dir": str(bag_dir), "idle_rate": 0.0},
-                      env=env, log_dir=bag_dir / "logs")
+    policy_file = Path(args.policy).resolve()
+    print(f"[demo 1/4] starting arm_sim (lockstep), nops_planner and xcsf_policy ({policy_file.name}); "
+          f"bags in {bag_dir}", flush=True)
+    nodes = [NodeProcess("arm_sim", {"mode": "lockstep", "bag_dir": str(bag_dir), "idle_rate": 10.0}, env=env,
+                         log_dir=bag_dir / "logs"),
+             NodeProcess("nops_planner", {}, env=env, log_dir=bag_dir / "logs")]
+    if policy_file.exists():
+        nodes.append(NodeProcess("xcsf_policy", {"policy_file": str(policy_file)}, env=env,
+                                 log_dir=bag_dir / "logs"))
     rclpy.init()
-    from reach_cli.ros_client import RosClient
     client = RosClient("adaptive_reach_demo")
+    rows = []
     try:
-        if not client.wait_for_simulator(30.0):
-            print(sim.log(), file=sys.stderr)
+        if not client.wait_for_simulator(60.0):
+            for n in nodes:
+                print(n.log(), file=sys.stderr)
             raise RuntimeError("the arm_sim node did not come up")
-        print(f"[demo 2/3] one open-loop episode towards ({target[0, 0]:.3f}, {target[0, 1]:.3f}) over ROS",
-              flush=True)
-        t0 = time.perf_counter()
-        result = client.lockstep_episode(target[0], open_loop_sequence(), controller="open_loop")
-        wall = time.perf_counter() - t0
-        print(f"  J={result.cost:+.5f}  reached={result.reached}  outcome={result.outcome}  "
-              f"steps={result.steps}  effort={result.effort:.4g}  final distance={result.final_distance:.3f} m"
-              f"  ({wall:.2f} s wall)")
-        print(f"[demo 3/3] the episode's bag: {result.bag_path}")
-        print(bags.bag_info(result.bag_path))
+        print("[demo 2/4] NOPS (re-planning every step) reaches A and B over ROS", flush=True)
+        for name in ("A", "B"):
+            t0 = time.perf_counter()
+            ok, res = client.reach(sets[name], controller="nops", timeout=300.0)
+            rows.append((f"nops -> {name}", res if ok else None, time.perf_counter() - t0))
+        if policy_file.exists():
+            print(f"[demo 3/4] the XCSF policy reaches {args.policy_targets} learning targets over ROS", flush=True)
+            for i in range(args.policy_targets):
+                t0 = time.perf_counter()
+                ok, res = client.reach(sets["L"][i], controller="policy", timeout=60.0)
+                rows.append((f"policy -> L[{i}]", res if ok else None, time.perf_counter() - t0))
+        else:
+            print(f"[demo 3/4] no policy file at {policy_file}: skipped (adaptive-reach train makes one)")
+        print("[demo 4/4] episodes")
+        print(f"  {'episode':<16} {'J':>10} {'reached':>8} {'duration':>9} {'effort':>9} {'wall s':>8}  bag")
+        for label, res, wall in rows:
+            if res is None:
+                print(f"  {label:<16} goal rejected")
+                continue
+            r = res.result
+            print(f"  {label:<16} {r.cost:>+10.5f} {str(r.reached):>8} {r.duration:>8.2f}s {r.effort:>9.3g} "
+                  f"{wall:>8.2f}  {Path(r.bag_path).name}")
+        done = [res.result for _, res, _ in rows if res is not None]
+        if done:
+            print(f"\nfirst bag ({done[0].bag_path}):")
+            print(bags.bag_info(done[0].bag_path))
     finally:
         client.close()
         rclpy.try_shutdown()
-        sim.stop()
+        for n in nodes:
+            n.stop()
     return 0

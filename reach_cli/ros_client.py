@@ -34,6 +34,10 @@ class RosClient:
         self.refusals: list = []
         self.parameters: list = []
         self._lock = threading.Lock()
+        # rclpy's action and service clients register a request after sending it: a response handled by
+        # the spinning thread in between is dropped ("Ignoring unexpected goal response").  Requests and
+        # spinning therefore take turns on this lock.
+        self._call_lock = threading.Lock()
         self._state_event = threading.Event()
         self.node.create_subscription(ArmState, "arm/state", self._on_state, convert.STATE_QOS)
         self.node.create_subscription(EpisodeResult, "arm/episode_result", self._on_result, convert.RELIABLE)
@@ -57,7 +61,13 @@ class RosClient:
     # ---- plumbing ----
     def _spin(self):
         while not self._stop.is_set():
-            self.executor.spin_once(timeout_sec=0.02)
+            with self._call_lock:
+                self.executor.spin_once(timeout_sec=0.005)
+            time.sleep(0.0002)
+
+    def _call(self, fn, *args, **kwargs):
+        with self._call_lock:
+            return fn(*args, **kwargs)
 
     def _on_state(self, msg):
         with self._lock:
@@ -96,7 +106,7 @@ class RosClient:
         req.target = self.convert.point(target)
         req.controller = controller
         req.policy_version = int(policy_version)
-        fut = self.reset_cli.call_async(req)
+        fut = self._call(self.reset_cli.call_async, req)
         if not self.wait(fut.done, timeout):
             raise TimeoutError("no answer from /arm/reset (is the arm_sim node running?)")
         return fut.result()
@@ -139,13 +149,13 @@ class RosClient:
         goal = self.types["Reach"].Goal()
         goal.target = self.convert.point(target)
         goal.time_limit = float(time_limit)
-        fut = client.send_goal_async(goal, feedback_callback=feedback)
+        fut = self._call(client.send_goal_async, goal, feedback_callback=feedback)
         if not self.wait(fut.done, 20.0):
             raise TimeoutError("Reach goal not answered")
         handle = fut.result()
         if not handle.accepted:
             return False, "goal rejected"
-        res_fut = handle.get_result_async()
+        res_fut = self._call(handle.get_result_async)
         if not self.wait(res_fut.done, timeout):
             raise TimeoutError("Reach result not received")
         return True, res_fut.result().result
@@ -159,13 +169,13 @@ class RosClient:
         goal.iterations = int(iterations)
         goal.time_limit = float(time_limit)
         goal.method = method
-        fut = self.adapt_cli.send_goal_async(goal, feedback_callback=feedback)
+        fut = self._call(self.adapt_cli.send_goal_async, goal, feedback_callback=feedback)
         if not self.wait(fut.done, 20.0):
             raise TimeoutError("Adapt goal not answered")
         handle = fut.result()
         if not handle.accepted:
             return False, "goal rejected"
-        res_fut = handle.get_result_async()
+        res_fut = self._call(handle.get_result_async)
         if not self.wait(res_fut.done, timeout):
             raise TimeoutError("Adapt result not received")
         return True, res_fut.result().result

@@ -1,0 +1,82 @@
+"""NOPS against a wall clock: re-plans in a worker thread, falls back to the last plan on a miss.
+
+No ROS here.  In lockstep the planner node simply calls NOPSPlanner.command for every state.  In
+realtime a re-plan can take longer than a control period, so DeadlinePlanner.command(state, step) waits
+for the re-plan at most `deadline` seconds; if it is not ready, the last finished plan's next command
+(its feed-forward plus feedback term at the state reached) is returned and a miss is counted, while the
+re-plan goes on and its plan is used from the next step on.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import threading
+from typing import Optional
+
+import numpy as np
+
+from arm_sim import PlantState
+
+from . import arm_model
+from .nops import NOPSPlanner
+
+
+class DeadlinePlanner:
+    """A NOPSPlanner with a control deadline (seconds)."""
+
+    def __init__(self, planner: NOPSPlanner, deadline: float):
+        self.planner = planner
+        self.deadline = float(deadline)
+        self.misses = 0
+        self._pool = cf.ThreadPoolExecutor(max_workers=1)
+        self._future: Optional[cf.Future] = None
+        self._lock = threading.Lock()
+        self._plan = None          # (plan, step the plan's index 0 corresponds to)
+        self._last_step = -1
+
+    def reset(self, target: np.ndarray) -> None:
+        if self._future is not None:
+            self._future.result()          # let a running re-plan finish before the planner is reset
+        self._future = None
+        self.planner.reset(target)
+        self.misses = 0
+        self._plan = None
+        self._last_step = -1
+
+    def _compute(self, state: PlantState, step: int) -> np.ndarray:
+        skipped = step - self._last_step - 1
+        if self._last_step >= 0 and skipped > 0:
+            self.planner.advance(skipped)       # steps that passed on fallback commands
+        u = self.planner.command(state)
+        with self._lock:
+            plan = self.planner.plan
+            if plan is not None:
+                self._plan = (plan, step - (self.planner.plan_index - 1))
+            self._last_step = step
+        return u
+
+    def command(self, state: PlantState, step: int) -> np.ndarray:
+        if self._future is None:
+            self._future = self._pool.submit(self._compute, state.copy(), int(step))
+        try:
+            u = self._future.result(timeout=self.deadline)
+            self._future = None
+            return u
+        except cf.TimeoutError:
+            self.misses += 1
+            return self.fallback(state, step)
+
+    def fallback(self, state: PlantState, step: int) -> np.ndarray:
+        """The last plan's command for this step with its feedback gain (zeros if none or past its end)."""
+        with self._lock:
+            if self._plan is None:
+                return np.zeros(6)
+            plan, step0 = self._plan
+        i = step - step0
+        if i < 0 or i >= plan.n_steps:
+            return np.zeros(6)
+        x = arm_model.pack_state(self.planner.params, state)[0]
+        return np.clip(plan.commands[i] + plan.gains[i] @ (x - plan.states[i]), 0.0, 1.0)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)

@@ -1,0 +1,59 @@
+"""The planner node over DDS on loopback: Reach to A through the simulator in lockstep equals the
+in-process planner; unreachable and NaN goals are refused."""
+
+import math
+
+import numpy as np
+import pytest
+
+from arm_sim import ArmParams, bags, make_target_sets
+from conftest import Spinner, needs_ros
+
+pytestmark = [needs_ros, pytest.mark.ros]
+
+
+@pytest.fixture
+def system(ros_context, tmp_path):
+    from rclpy.parameter import Parameter
+    from arm_sim.node import ArmSimNode
+    from nops_planner.node import NOPSPlannerNode
+    from reach_cli.ros_client import RosClient
+    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="lockstep"),
+                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
+                                          Parameter("idle_rate", value=0.0)])
+    planner = NOPSPlannerNode()
+    spin = Spinner(sim, planner)
+    client = RosClient("test_planner_client")
+    assert client.wait_for_simulator(10.0)
+    yield sim, planner, client
+    client.close()
+    spin.stop()
+    sim.shutdown()
+    for n in (sim, planner):
+        n.destroy_node()
+
+
+def test_reach_A_over_ros_equals_the_in_process_planner(system):
+    from nops_planner.nops import NOPSPlanner
+    sim, planner, client = system
+    p = ArmParams()
+    A = make_target_sets(p)["A"]
+    feedback = []
+    ok, res = client.reach(A, controller="nops", feedback=lambda fb: feedback.append(fb.feedback))
+    assert ok and res.success, res.message
+    ref = NOPSPlanner(p).run(A)
+    r = res.result
+    assert r.reached and r.controller == "nops"
+    assert r.steps == ref.commands.shape[0]
+    assert r.cost == pytest.approx(ref.J, abs=1e-6)
+    assert feedback and feedback[-1].step >= 1 and feedback[0].distance > 0.09
+    ep = bags.read_episodes(r.bag_path)[0]
+    np.testing.assert_allclose(ep.u, ref.commands, atol=1e-9)
+
+
+@pytest.mark.parametrize("target", [(1.0, 1.0), (0.0, 0.0), (math.nan, 0.4)])
+def test_unreachable_or_nan_goal_refused(system, target):
+    sim, planner, client = system
+    ok, why = client.reach(target, controller="nops")
+    assert not ok and "rejected" in why
+    assert sim.sim.episode_id == 0

@@ -1,0 +1,124 @@
+"""The policy node over DDS on loopback: a /goal is reached as in process, a PolicyParameters update
+changes the commands and the version, bad goals and bad updates are refused, a newer goal pre-empts."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arm_sim import ArmParams, bags, make_target_sets, rollout
+from conftest import ROOT, Spinner, needs_ros
+
+pytestmark = [needs_ros, pytest.mark.ros]
+POLICY = ROOT / "policies" / "pi0.npz"
+
+
+@pytest.fixture
+def system(ros_context, tmp_path):
+    from rclpy.parameter import Parameter
+    from arm_sim.node import ArmSimNode
+    from reach_cli.ros_client import RosClient
+    from xcsf_policy.node import XCSFPolicyNode
+    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="lockstep"),
+                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
+                                          Parameter("idle_rate", value=0.0)])
+    pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY)),
+                                              Parameter("save_dir", value=str(tmp_path / "saved"))])
+    spin = Spinner(sim, pol)
+    client = RosClient("test_policy_client")
+    assert client.wait_for_simulator(10.0)
+    yield sim, pol, client
+    client.close()
+    spin.stop()
+    sim.shutdown()
+    for n in (sim, pol):
+        n.destroy_node()
+
+
+def reached_target():
+    """An L target the shipped policy reaches in process (the node must do the same over ROS)."""
+    from xcsf_policy.policy import XCSFPolicy
+    policy = XCSFPolicy.load(POLICY)
+    L = make_target_sets(policy.params)["L"]
+    res = rollout(policy.params, policy, L)
+    assert res.reached.any(), "the shipped policy reaches no L target"
+    b = int(np.flatnonzero(res.reached)[0])
+    return L[b], float(res.J[b]), policy
+
+
+def test_goal_topic_episode_is_reached_as_in_process(system):
+    sim, pol, client = system
+    target, J, _ = reached_target()
+    n = len(client.results)
+    client.publish_goal(target)
+    assert client.wait(lambda: len(client.results) > n, 20.0)
+    r = client.results[-1]
+    assert r.controller == "policy" and r.reached
+    assert r.cost == pytest.approx(J, abs=1e-9)
+    assert bags.read_episodes(r.bag_path)[0].complete
+
+
+def test_reach_action_and_parameter_update_change_commands_and_version(system):
+    from adaptive_reach.msg import PolicyParameters
+    from arm_sim import convert
+    sim, pol, client = system
+    target, J, policy = reached_target()
+    ok, res = client.reach(target, controller="policy")
+    assert ok and res.success and res.result.policy_version == policy.version
+    e0 = bags.read_episodes(res.result.bag_path)[0]
+    pub = client.node.create_publisher(PolicyParameters, "policy/parameters", convert.RELIABLE)
+    assert client.wait(lambda: pub.get_subscription_count() > 0, 10.0)
+    msg = PolicyParameters()
+    msg.policy_version = policy.version + 1
+    msg.base_version = policy.version
+    msg.sparse = False
+    msg.theta = (policy.get_param_vector() * 0.5).tolist()
+    msg.source = "test"
+    pub.publish(msg)
+    assert client.wait(lambda: pol.runtime.version == policy.version + 1, 10.0)
+    ok, res2 = client.reach(target, controller="policy")
+    assert ok and res2.result.policy_version == policy.version + 1
+    e1 = bags.read_episodes(res2.result.bag_path)[0]
+    assert not np.allclose(e0.u[:5], e1.u[:5])     # halved weights, other commands
+    # A wrong-sized or NaN update is refused and changes nothing.
+    bad = PolicyParameters()
+    bad.policy_version = policy.version + 2
+    bad.theta = [0.0] * 5
+    pub.publish(bad)
+    nan = PolicyParameters()
+    nan.policy_version = policy.version + 3
+    nan.theta = [math.nan] * policy.n_params
+    pub.publish(nan)
+    client.wait(lambda: False, 0.5)
+    assert pol.runtime.version == policy.version + 1
+
+
+def test_bad_goals_refused_and_a_newer_goal_preempts(system):
+    sim, pol, client = system
+    ok, why = client.reach((2.0, 2.0), controller="policy")
+    assert not ok
+    client.publish_goal((math.nan, 0.3))
+    client.wait(lambda: False, 0.3)
+    assert sim.sim.episode_id == 0
+    L = make_target_sets(ArmParams())["L"]
+    client.publish_goal(L[0])
+    client.publish_goal(L[1])
+    assert client.wait(lambda: len(client.results) >= 2, 30.0)
+    first, second = client.results[0], client.results[1]
+    assert first.outcome == "preempted" and first.episode_id < second.episode_id
+    np.testing.assert_allclose([second.target.x, second.target.y], L[1])
+
+
+def test_save_service_writes_the_running_policy(system, tmp_path):
+    from adaptive_reach.srv import SavePolicy
+    from xcsf_policy.policy import XCSFPolicy
+    sim, pol, client = system
+    cli = client.node.create_client(SavePolicy, "xcsf_policy/save")
+    assert cli.wait_for_service(timeout_sec=10.0)
+    fut = cli.call_async(SavePolicy.Request(path=str(tmp_path / "saved.npz")))
+    assert client.wait(fut.done, 10.0)
+    r = fut.result()
+    assert r.success and Path(r.path).exists()
+    back = XCSFPolicy.load(r.path)
+    np.testing.assert_array_equal(back.get_param_vector(), pol.runtime.policy.get_param_vector())

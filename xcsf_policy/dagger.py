@@ -1,0 +1,156 @@
+"""DAgger (Ross, Gordon & Bagnell 2011): the planner labels the states the learned policy visits.
+
+Round 0 is plain cloning of the demonstrations (the paper's method).  Each later round runs the current
+policy closed loop on the learning targets (one batched rollout), picks visited states (every state of
+the final approach, where cloning fails, and a thinned sample of the rest, at most `max_states` per
+round), has NOPS compute its near-optimal command at each (cold re-plans from those very states, in
+parallel worker processes), records those episodes with their labels as bags (labeller "nops"), adds
+the pairs to the training set and keeps training the same XCSF on the aggregate (the demonstrations stay
+in it).  Work items carry their states, so labels do not depend on the executor or worker count.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from arm_sim import ArmParams, bags, parallel, rollout
+from arm_sim.plant import hand_velocity
+
+from .policy import PolicySettings, XCSFPolicy, samples_from_episodes, train_policy
+
+
+@dataclass(frozen=True)
+class RelabelItem:
+    index: int
+    x: np.ndarray          # planner states (S, 4)
+    targets: np.ndarray    # (S, 2)
+    params: dict
+
+
+def relabel_item(item: RelabelItem) -> tuple[int, np.ndarray]:
+    """Worker: NOPS commands (S, 6) at the item's states."""
+    from nops_planner.nops import relabel
+    p = ArmParams.from_dict(item.params)
+    return item.index, relabel(p, item.x, item.targets)
+
+
+@dataclass
+class DaggerOutcome:
+    policy: XCSFPolicy
+    rounds: list = field(default_factory=list)
+    labelled_episodes: list = field(default_factory=list)
+
+
+def select_states(steps: np.ndarray, reached: np.ndarray, approach: int, stride: int,
+                  max_states: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Per episode, the step indices to label: the last `approach` states of an episode that failed,
+    every `stride`-th state otherwise, thinned at random to at most max_states in all."""
+    picks = []
+    for b, n in enumerate(steps):
+        n = int(n)
+        idx = set(range(0, n, stride))
+        if not reached[b]:
+            idx |= set(range(max(0, n - approach), n))
+        picks.append(np.array(sorted(idx), dtype=int))
+    total = sum(len(p) for p in picks)
+    if total > max_states:
+        keep = rng.choice(total, size=max_states, replace=False)
+        mask = np.zeros(total, dtype=bool)
+        mask[keep] = True
+        out, at = [], 0
+        for p in picks:
+            out.append(p[mask[at:at + len(p)]])
+            at += len(p)
+        picks = out
+    return picks
+
+
+def dagger_round(policy: XCSFPolicy, targets: np.ndarray, rng: np.random.Generator, executor,
+                 max_states: int = 400, approach: int = 30, stride: int = 8, first_id: int = 1,
+                 show: bool = True) -> tuple[list, dict]:
+    """One round: roll out, select, relabel; returns (labelled Episodes, round statistics)."""
+    p = policy.params
+    res = rollout(p, policy, targets, record=True)
+    picks = select_states(res.steps, res.reached, approach, stride, max_states, rng)
+    tr = res.trajectories
+    items = []
+    for b, idx in enumerate(picks):
+        if idx.size:
+            x = np.concatenate([tr.q[b, idx], tr.qd[b, idx]], axis=1)
+            items.append(RelabelItem(b, x, np.repeat(targets[b][None], idx.size, axis=0), p.to_dict()))
+    t0 = time.perf_counter()
+    labels = dict(parallel.run_items(relabel_item, items, executor, f"NOPS relabelling "
+                                     f"({sum(len(i.x) for i in items)} states)", show=show))
+    elapsed = time.perf_counter() - t0
+    episodes = []
+    for b, idx in enumerate(picks):
+        if not idx.size:
+            continue
+        q, qd = tr.q[b, idx], tr.qd[b, idx]
+        # A labelled "episode" holds the visited states (not consecutive) with the planner's labels.
+        eid = first_id + b
+        episodes.append(bags.Episode(
+            episode_id=eid, target=targets[b].copy(), controller="policy", policy_version=policy.version,
+            t=idx * p.dt_control, q=q, qd=qd, a=tr.a[b, idx], hand=tr.hand[b, idx],
+            hand_velocity=hand_velocity(p, q, qd), u=tr.u[b, idx[idx < res.steps[b]]][:max(0, idx.size)],
+            labels=labels[b], labeller="nops",
+            info={"kind": "dagger_relabel", "steps": idx.tolist()}))
+    stats = {"success_L": float(res.reached.mean()), "J_mean_L": float(res.J.mean()),
+             "J_std_L": float(res.J.std()), "planner_calls": int(sum(len(i.x) for i in items)),
+             "relabel_time_s": elapsed}
+    return episodes, stats
+
+
+def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", iterations: Optional[int] = None,
+               seed: int = 0, jobs: int = 1, scheduler: Optional[str] = None,
+               relabel_out: Optional[str] = None, targets: Optional[np.ndarray] = None,
+               iterations_per_round: Optional[int] = None, max_states: int = 400,
+               settings: Optional[PolicySettings] = None, show: bool = True,
+               on_round: Optional[Callable[[dict, XCSFPolicy], None]] = None) -> DaggerOutcome:
+    """Plain cloning, then `rounds` DAgger rounds on the demos' targets (or `targets`)."""
+    rng = np.random.default_rng(seed)
+    targets = np.array([e.target for e in demos]) if targets is None else np.asarray(targets)
+    t0 = time.perf_counter()
+    policy = train_policy(p, demos, profile=profile, iterations=iterations, rng=rng, settings=settings,
+                          provenance={"seed": seed, "dagger_rounds": rounds})
+    train_time = time.perf_counter() - t0
+    per_round = iterations_per_round or max(20_000, (iterations or 200_000) // 2)
+    aggregate = list(demos)
+    outcome = DaggerOutcome(policy)
+    executor = parallel.make_executor(jobs, scheduler)
+    try:
+        for r in range(rounds + 1):
+            if r > 0:
+                labelled, stats = dagger_round(policy, targets, rng, executor, max_states=max_states,
+                                               first_id=1000 * r + 1, show=show)
+                aggregate.extend(labelled)
+                outcome.labelled_episodes.extend(labelled)
+                if relabel_out:
+                    out = Path(relabel_out) / f"round_{r:02d}"
+                    for e in labelled:
+                        bags.write_episode(out / bags.episode_dirname("relabel", e.episode_id, e.target), p, e)
+                X, Y = samples_from_episodes(p, policy.settings, aggregate)
+                t1 = time.perf_counter()
+                policy.model.fit(X, Y, per_round, rng=rng)
+                train_time += time.perf_counter() - t1
+                policy.provenance["samples"] = int(X.shape[0])
+            ev = rollout(p, policy, targets)
+            row = {"round": r, "success_L": float(ev.reached.mean()), "J_mean_L": float(ev.J.mean()),
+                   "J_std_L": float(ev.J.std()), "samples": int(samples_from_episodes(p, policy.settings,
+                                                                                       aggregate)[0].shape[0])}
+            if r > 0:
+                row.update(planner_calls=stats["planner_calls"], relabel_time_s=stats["relabel_time_s"])
+            else:
+                row.update(planner_calls=0, relabel_time_s=0.0)
+            outcome.rounds.append(row)
+            if on_round is not None:
+                on_round(row, policy)
+    finally:
+        executor.shutdown(wait=True)
+    policy.provenance.update({"train_time_s": train_time, "dagger": outcome.rounds})
+    return outcome
