@@ -19,14 +19,12 @@ import os
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
 from arm_sim import ArmParams, PlantState, hand_position
-from arm_sim.plant import hand_velocity
 
 from .xcsf import XCSF, XCSFParams
 
@@ -196,6 +194,9 @@ class XCSFPolicy:
                 np.savez_compressed(fh, **self.to_arrays())
                 fh.flush()
                 os.fsync(fh.fileno())
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)      # mkstemp makes 0600; a policy file is an ordinary file
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
