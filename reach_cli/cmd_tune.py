@@ -18,6 +18,7 @@ def add_arguments(p) -> None:
     p.add_argument("--json", help="cost per iteration with elapsed time, before/after evaluations")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples", type=int, default=None, help="samples per iteration (paper: 100)")
+    p.add_argument("--sigma2-init", type=float, default=None, help="initial variance (paper: 0.1)")
 
 
 def run(args) -> int:
@@ -33,7 +34,12 @@ def run(args) -> int:
     p = policy.params
     name, targets = parse_targets(p, args.targets)
     L = make_target_sets(p)["L"]
-    cem = CEMSettings() if args.samples is None else CEMSettings(n_samples=args.samples)
+    changes = {}
+    if args.samples is not None:
+        changes["n_samples"] = args.samples
+    if args.sigma2_init is not None:
+        changes["sigma2_init"] = args.sigma2_init
+    cem = CEMSettings(**changes)
     theta0 = policy.get_param_vector().copy()
     before = {"targets": evaluate_theta(policy, theta0, targets), "L": evaluate_theta(policy, theta0, L)}
     print(f"tune {args.method} on {name}: before J = {before['targets']['J_mean']:+.5f} on {name}, "
