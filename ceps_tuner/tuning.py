@@ -23,15 +23,27 @@ from .cem import CEMSettings
 from .search import GCEPS, LCEPS, SearchResult, SearchSettings
 
 METHODS = ("lceps", "gceps", "lceps-active")
+#: LCEPS weightings: 'binary' (the paper: 1 if a classifier matched any state of the target's episode),
+#: 'share' (ours: the classifier's matches on this episode over its matches on this episode plus the
+#: mean policy's episodes to the reference targets, so classifiers every movement uses, near the start,
+#: move little and the rest of the workspace keeps its behaviour).
+WEIGHTINGS = ("binary", "share")
 
 
 class PolicyEvaluator:
     """Scores parameter vectors of an XCSFPolicy with batched in-process rollouts on the plant model."""
 
-    def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000):
+    def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
+                 weighting: str = "binary", reference_targets: Optional[np.ndarray] = None):
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
+        if weighting == "share" and reference_targets is None:
+            raise ValueError("the 'share' weighting needs reference targets (e.g. the learning set L)")
         self.policy = policy
         self.params = params or policy.params
         self.max_batch = int(max_batch)
+        self.weighting = weighting
+        self.reference_targets = None if reference_targets is None else np.asarray(reference_targets, float)
         self.episodes = 0
 
     def evaluate(self, thetas: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -55,13 +67,31 @@ class PolicyEvaluator:
         return rollout(self.params, self.policy.with_samples(theta[None, :], np.zeros(1, dtype=np.int64)),
                        np.asarray(target, dtype=float).reshape(1, 2), record=True)
 
-    def matched(self, theta: np.ndarray, target: np.ndarray) -> np.ndarray:
-        res = self.episode(theta, target)
-        self.episodes += 1
-        k = int(res.steps[0])
+    def _match_counts(self, theta: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """(M, n_classifiers): states of theta's episode to each target that each classifier matched."""
+        res = rollout(self.params, self.policy.with_samples(theta[None, :], np.zeros(len(targets), dtype=np.int64)),
+                      targets, record=True)
+        self.episodes += len(targets)
         tr = res.trajectories
-        idx = self.policy.matched_classifiers(tr.q[0, :k + 1], tr.qd[0, :k + 1], np.asarray(target))
-        return self.policy.param_weights(idx)
+        counts = np.zeros((len(targets), self.policy.n_classifiers))
+        for b in range(len(targets)):
+            k = int(res.steps[b])
+            x = self.policy.features(tr.q[b, :k + 1], tr.qd[b, :k + 1], np.broadcast_to(targets[b], (k + 1, 2)))
+            counts[b] = self.policy.model.match(x).sum(axis=0)
+        return counts
+
+    def matched(self, theta: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """LCEPS weights w (D,) of theta's episode to target (see WEIGHTINGS)."""
+        target = np.asarray(target, dtype=float).reshape(1, 2)
+        own = self._match_counts(theta, target)[0]
+        if self.weighting == "binary":
+            per_classifier = (own > 0).astype(float)
+        else:
+            ref = self._match_counts(theta, self.reference_targets).sum(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                per_classifier = np.where(own > 0, own / (own + ref), 0.0)
+        size = self.policy.model.n_out * (self.policy.model.n_in + 1)
+        return np.repeat(per_classifier, size)
 
     def costs(self, theta: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """J (M,) of one theta on each target."""
@@ -91,7 +121,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          iterations: int = 0, time_limit: float = 0.0, cem: Optional[CEMSettings] = None,
          reference_costs: Optional[np.ndarray] = None,
          progress: Optional[Callable] = None, cancel: Optional[Callable[[], bool]] = None,
-         var0: Optional[np.ndarray] = None) -> tuple[np.ndarray, SearchResult]:
+         var0: Optional[np.ndarray] = None, weighting: str = "binary",
+         reference_targets: Optional[np.ndarray] = None) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
@@ -105,7 +136,7 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     cem = cem or CEMSettings()
     search = SearchSettings(max_iterations=int(max(0, iterations)), time_limit=float(max(0.0, time_limit)),
                             target_selection="active" if method == "lceps-active" else "sweep")
-    evaluator = PolicyEvaluator(policy)
+    evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(

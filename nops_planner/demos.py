@@ -54,8 +54,7 @@ def episode_from_nops(p: ArmParams, res: NOPSResult, episode_id: int, controller
     return bags.Episode(episode_id=int(episode_id), target=np.asarray(res.target), controller=controller,
                         policy_version=0, t=np.arange(k + 1) * p.dt_control, q=q, qd=qd, a=a,
                         hand=np.asarray(res.hand), hand_velocity=hand_velocity(p, q, qd),
-                        u=np.asarray(res.commands), result=summary,
-                        info={"solve_time_s": float(res.solve_time_s), **(info or {})})
+                        u=np.asarray(res.commands), result=summary, info=dict(info or {}))
 
 
 def run_item(item: DemoItem) -> tuple[int, NOPSResult]:
@@ -78,6 +77,29 @@ def existing_complete(out: Path, index: int, target) -> bool:
     except (bags.BagError, OSError):
         return False
     return len(eps) == 1 and eps[0].complete
+
+
+TIMING_FILE = "planning_times.json"
+
+
+def _record_timing(out: Path, results: dict) -> None:
+    """Planning wall times go beside the bags, not in them, so the bags stay bit-identical."""
+    import json
+    path = out / TIMING_FILE
+    data = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+    for index, r in results.items():
+        data[str(index)] = r["solve_time_s"]
+    path.write_text(json.dumps(dict(sorted(data.items(), key=lambda kv: int(kv[0]))), indent=1) + "\n",
+                    encoding="utf-8")
+
+
+def planning_times(out: str | Path) -> dict:
+    """{episode index: planning seconds} recorded by generate_demos (empty if none)."""
+    import json
+    path = Path(out) / TIMING_FILE
+    if not path.exists():
+        return {}
+    return {int(k): float(v) for k, v in json.loads(path.read_text(encoding="utf-8")).items()}
 
 
 def generate_demos(p: ArmParams, targets: np.ndarray, out: str | Path, jobs: int = 1,
@@ -115,4 +137,5 @@ def generate_demos(p: ArmParams, targets: np.ndarray, out: str | Path, jobs: int
                                show=show)
         finally:
             executor.shutdown(wait=True)
+            _record_timing(out, results)
     return {"out": str(out), "planned": sorted(results), "skipped": skipped, "results": results}

@@ -292,9 +292,17 @@ class NOPSPlanner:
         self._episode.since += int(steps)
         self._episode.step += int(steps)
 
-    def reset(self, target: np.ndarray) -> None:
-        """Start an episode towards target (2,) in m (checked finite and reachable)."""
+    def reset(self, target: np.ndarray, start: Optional[PlantState] = None) -> None:
+        """Start an episode towards target (2,) in m (checked finite and reachable).
+
+        With ``start`` (a PlantState of batch 1) the first plan, a full duration search taking about
+        a second, is computed now rather than by the first command (useful against a wall clock).
+        """
         self._episode = _Episode(target=check_targets(self.params, target)[0])
+        if start is not None:
+            t0 = time.perf_counter()
+            self._search(arm_model.pack_state(self.params, start)[0], self.params.max_steps)
+            self._episode.solve_time_s += time.perf_counter() - t0
 
     def command(self, state: PlantState) -> np.ndarray:
         """The command u (6,) in [0, 1] to apply at ``state`` (a PlantState of batch 1)."""
@@ -382,6 +390,8 @@ class NOPSPlanner:
         self.reset(target)
         ep = self._episode
         state = start_state(p, 1) if start is None else start.copy()
+        if state.batch != 1:
+            raise ValueError(f"start state must have batch 1, got {state.batch}")
         states = [arm_model.pack_state(p, state)[0]]
         commands, durations, iters = [], [], []
         reach_step = None

@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from arm_sim import PlantState
+from arm_sim import PlantState, start_state
 
 from . import arm_model
 from .nops import NOPSPlanner
@@ -34,11 +34,14 @@ class DeadlinePlanner:
         self._plan = None          # (plan, step the plan's index 0 corresponds to)
         self._last_step = -1
 
-    def reset(self, target: np.ndarray) -> None:
+    def reset(self, target: np.ndarray, start: Optional[PlantState] = None) -> None:
+        """Start an episode; the first plan (a full duration search, ~1 s) is made now, before the clock
+        runs, from start (default: the task's start state)."""
         if self._future is not None:
             self._future.result()          # let a running re-plan finish before the planner is reset
         self._future = None
-        self.planner.reset(target)
+        p = self.planner.params
+        self.planner.reset(target, start=start if start is not None else start_state(p, 1))
         self.misses = 0
         self._plan = None
         self._last_step = -1
@@ -55,6 +58,10 @@ class DeadlinePlanner:
             self._last_step = step
         return u
 
+    def first_plan(self):
+        """The plan made by reset (None before): its index 0 is step 0."""
+        return self.planner.plan
+
     def command(self, state: PlantState, step: int) -> np.ndarray:
         if self._future is None:
             self._future = self._pool.submit(self._compute, state.copy(), int(step))
@@ -70,7 +77,9 @@ class DeadlinePlanner:
         """The last plan's command for this step with its feedback gain (zeros if none or past its end)."""
         with self._lock:
             if self._plan is None:
-                return np.zeros(6)
+                if self.planner.plan is None:
+                    return np.zeros(6)
+                self._plan = (self.planner.plan, 0)
             plan, step0 = self._plan
         i = step - step0
         if i < 0 or i >= plan.n_steps:

@@ -421,6 +421,10 @@ def test_command_interface_equals_run_and_is_deterministic():
         np.testing.assert_array_equal(u, ref.commands[k])
         state = control_step(P, state, u[None])
     assert bool(in_goal(P, state, SETS["L"][1][None])[0])
+    # The first plan can be computed at reset; the commands are the same.
+    planner.reset(SETS["L"][1], start=start_state(P))
+    assert planner.plan is not None and planner.plan_index == 0
+    np.testing.assert_array_equal(planner.command(start_state(P)), ref.commands[0])
     with pytest.raises(RuntimeError):
         NOPSPlanner(P).command(start_state(P))
     with pytest.raises(ValueError, match="outside the reachable workspace"):
