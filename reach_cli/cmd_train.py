@@ -17,6 +17,7 @@ def add_arguments(p) -> None:
                    help="DAgger rounds: the planner relabels the states the policy visits")
     p.add_argument("--jobs", type=int, default=None, help="relabelling worker processes")
     p.add_argument("--relabel-out", default=None, help="where relabelled episode bags go")
+    p.add_argument("--max-states", type=int, default=400, help="DAgger: states relabelled per round at most")
 
 
 def run(args) -> int:
@@ -34,13 +35,17 @@ def run(args) -> int:
     if args.dagger > 0:
         from arm_sim.parallel import default_jobs
         from xcsf_policy.dagger import run_dagger
+        def report(r, policy):
+            print(f"  round {r['round']}: success on L {100 * r['success_L']:.0f} %, mean J {r['J_mean_L']:+.5f}, "
+                  f"{r['samples']} samples, {r['planner_calls']} planner calls in {r['relabel_time_s']:.1f} s",
+                  flush=True)
+            policy.save(f"{args.out}.round{r['round']}.npz")
+
         out = run_dagger(p, episodes, rounds=args.dagger, profile=args.profile, iterations=args.iterations,
                          seed=args.seed, jobs=default_jobs() if args.jobs is None else args.jobs,
-                         relabel_out=args.relabel_out or str(args.out) + ".relabelled")
+                         relabel_out=args.relabel_out or str(args.out) + ".relabelled",
+                         max_states=args.max_states, on_round=report)
         policy = out.policy
-        for r in out.rounds:
-            print(f"  round {r['round']}: success on L {100 * r['success_L']:.0f} %, mean J {r['J_mean_L']:+.5f}, "
-                  f"{r['planner_calls']} planner calls in {r['relabel_time_s']:.1f} s")
     else:
         label = f"XCSF training ({args.profile})"
         bar = {}
