@@ -11,7 +11,6 @@ Plant parameters are declared read-only with the prefix ``plant.``.
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 

@@ -42,87 +42,17 @@ part, so the default takes the fast end that still settles to about 1e-2.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
-
 import numpy as np
+
+from arm_sim.settings import SettingsMixin, setting
 
 __all__ = ["CEMSettings", "Distribution", "CEMRecord", "CEMResult", "CEM", "n_elites", "cem_update",
            "blend", "weighted_update", "sample"]
 
 
 # ---------------------------------------------------------------------------------------- settings
-def setting(default: Any, description: str, unit: str = "", low: float | None = None,
-            high: float | None = None, choices: tuple | None = None):
-    """A dataclass field carrying its description, unit, bounds and allowed choices as metadata."""
-    return dataclasses.field(default=default, metadata={"description": description, "unit": unit,
-                                                        "low": low, "high": high,
-                                                        "choices": choices})
-
-
-class SettingsMixin:
-    """Validation in ``__post_init__``, ``to_dict()``/``from_dict()`` and ``describe()`` for frozen
-    settings dataclasses whose fields are declared with :func:`setting` (bool, int, float, str)."""
-
-    VERSION: ClassVar[int] = 1
-
-    def __post_init__(self):
-        name = type(self).__name__
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            low, high, choices = f.metadata.get("low"), f.metadata.get("high"), f.metadata.get("choices")
-            if isinstance(f.default, bool):
-                if not isinstance(value, bool):
-                    raise ValueError(f"{name}.{f.name} must be a bool, got {value!r}")
-                continue
-            if isinstance(f.default, (int, float)):
-                if isinstance(value, bool) or not isinstance(value, (int, float, np.integer,
-                                                                     np.floating)):
-                    raise ValueError(f"{name}.{f.name} must be a number, got {value!r}")
-                if not math.isfinite(value):
-                    raise ValueError(f"{name}.{f.name} must be finite, got {value!r}")
-                if isinstance(f.default, int):
-                    if not float(value).is_integer():
-                        raise ValueError(f"{name}.{f.name} must be an integer, got {value!r}")
-                    value = int(value)
-                else:
-                    value = float(value)
-                object.__setattr__(self, f.name, value)
-                if (low is not None and value < low) or (high is not None and value > high):
-                    raise ValueError(f"{name}.{f.name}={value!r} outside [{low}, {high}]")
-            if choices is not None and value not in choices:
-                raise ValueError(f"{name}.{f.name} must be one of {choices}, got {value!r}")
-
-    def to_dict(self) -> dict:
-        """A JSON-able dict with 'class' and 'version' keys."""
-        d = {"class": type(self).__name__, "version": self.VERSION}
-        d.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]):
-        """Inverse of to_dict; a foreign class, a newer version or an unknown key raises ValueError."""
-        d = dict(d)
-        klass = d.pop("class", cls.__name__)
-        version = d.pop("version", cls.VERSION)
-        if klass != cls.__name__:
-            raise ValueError(f"not {cls.__name__} data (class {klass!r})")
-        if not isinstance(version, int) or version > cls.VERSION:
-            raise ValueError(f"{cls.__name__} version {version!r} is newer than this software "
-                             f"({cls.VERSION})")
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} keys: {unknown}")
-        return cls(**d)
-
-    @classmethod
-    def describe(cls) -> list[dict]:
-        """One dict per field (name, default, description, unit, low, high, choices)."""
-        return [{"name": f.name, "default": f.default, **f.metadata} for f in dataclasses.fields(cls)]
-
-
 @dataclass(frozen=True)
 class CEMSettings(SettingsMixin):
     """Constants of one CEM strategy (the paper's values by default). Seeds live with the caller."""

@@ -17,7 +17,6 @@ import queue
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 from geometry_msgs.msg import PointStamped

@@ -45,7 +45,9 @@ from typing import Callable, ClassVar
 
 import numpy as np
 
-from .cem import CEM, CEMSettings, Distribution, SettingsMixin, setting
+from arm_sim.settings import SettingsMixin, setting
+
+from .cem import CEM, CEMSettings, Distribution
 
 __all__ = ["SearchSettings", "IterationRecord", "SearchResult", "GCEPS", "LCEPS",
            "ActiveTargetSelector", "SweepSelector", "expected_improvement"]

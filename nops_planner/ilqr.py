@@ -31,7 +31,7 @@ from typing import Optional
 
 import numpy as np
 
-from ._settings import SettingsMixin, setting
+from arm_sim.settings import SettingsMixin, setting
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ._settings import SettingsMixin, setting
+from arm_sim.settings import SettingsMixin, setting
 from .ilqr import ILQRSettings
 
 _ILQR_FIELDS = ("tol_rel", "tol_abs", "tol_grad", "reg_init", "reg_min", "reg_max", "reg_factor",

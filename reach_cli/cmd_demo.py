@@ -12,8 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 
 def add_arguments(p) -> None:
     p.add_argument("--bag-dir", default="bags/demo", help="where the demo's episode bags go")

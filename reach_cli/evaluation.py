@@ -8,7 +8,7 @@ from typing import Optional
 import numpy as np
 
 from arm_sim import ArmParams, parallel, rollout
-from arm_sim.plant import hand_position, reachable
+from arm_sim.plant import reachable
 
 
 def workspace_grid(p: ArmParams, n: int = 25) -> np.ndarray:

@@ -4,7 +4,7 @@ in the aggregate; on a small case success does not fall after a round."""
 import numpy as np
 import pytest
 
-from arm_sim import ArmParams, bags, make_target_sets, rollout
+from arm_sim import ArmParams, bags, rollout
 from arm_sim.parallel import SerialExecutor
 from xcsf_policy.dagger import dagger_round, select_states
 from xcsf_policy.policy import samples_from_episodes, train_policy

@@ -2,7 +2,6 @@
 deadline fallback."""
 
 import numpy as np
-import pytest
 
 from arm_sim import ArmParams, bags, start_state
 from arm_sim.plant import control_step
@@ -17,7 +16,7 @@ TARGETS = np.array([[0.22, 0.50], [0.27, 0.46]])   # short movements: quick to p
 def test_demos_are_deterministic_resumable_and_independent_of_the_executor(tmp_path):
     one = generate_demos(P, TARGETS, tmp_path / "serial", jobs=1, show=False)
     assert one["planned"] == [1, 2] and not one["skipped"]
-    two = generate_demos(P, TARGETS, tmp_path / "pool", jobs=2, show=False)
+    generate_demos(P, TARGETS, tmp_path / "pool", jobs=2, show=False)
     dirs = lambda p: sorted(d for d in p.iterdir() if d.is_dir())  # noqa: E731
     assert len(dirs(tmp_path / "serial")) == 2
     for a, b in zip(dirs(tmp_path / "serial"), dirs(tmp_path / "pool")):

@@ -1,4 +1,4 @@
-"""Helpers for frozen settings dataclasses: fields with metadata, validation and JSON round trips.
+"""Helpers for frozen settings dataclasses (shared by the planner, the tuner and anyone else): fields with metadata, validation and JSON round trips.
 
 A settings class declares each field with :func:`setting` (default, description, unit, bounds or allowed
 choices in the field metadata) and inherits :class:`SettingsMixin`, which validates in
@@ -12,6 +12,8 @@ import dataclasses
 import math
 from typing import Any, ClassVar, Mapping
 
+import numpy as np
+
 
 def setting(default: Any, description: str, unit: str = "", low: float | None = None,
             high: float | None = None, choices: tuple | None = None):
@@ -22,7 +24,7 @@ def setting(default: Any, description: str, unit: str = "", low: float | None = 
 
 
 class SettingsMixin:
-    """Validation and serialisation shared by the planner's frozen settings dataclasses."""
+    """Validation and serialisation shared by the frozen settings dataclasses."""
 
     VERSION: ClassVar[int] = 1
 
@@ -35,12 +37,15 @@ class SettingsMixin:
                 if not isinstance(value, bool):
                     raise ValueError(f"{type(self).__name__}.{f.name} must be a bool, got {value!r}")
                 continue
+            if isinstance(f.default, (int, float)) and (
+                    isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))):
+                raise ValueError(f"{type(self).__name__}.{f.name} must be a number, got {value!r}")
             if isinstance(f.default, int) and not isinstance(f.default, bool):
-                if isinstance(value, bool) or not float(value).is_integer():
+                if not math.isfinite(float(value)) or not float(value).is_integer():
                     raise ValueError(f"{type(self).__name__}.{f.name} must be an integer, got {value!r}")
                 object.__setattr__(self, f.name, int(value))
                 value = int(value)
-            if isinstance(f.default, float) and isinstance(value, int) and not isinstance(value, bool):
+            if isinstance(f.default, float):
                 value = float(value)
                 object.__setattr__(self, f.name, value)
             if isinstance(f.default, tuple):
