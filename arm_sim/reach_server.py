@@ -129,8 +129,8 @@ class ReachServer:
 
     async def _run_episode(self, target: np.ndarray, goal_handle, command=None, controller=None, start=None):
         if not self.reset_cli.service_is_ready() and not self.reset_cli.wait_for_service(timeout_sec=0.0):
-            start = time.monotonic()
-            while not self.reset_cli.service_is_ready() and time.monotonic() - start < 5.0:
+            waited_from = time.monotonic()
+            while not self.reset_cli.service_is_ready() and time.monotonic() - waited_from < 5.0:
                 await _sleep(self.node, 0.05)
             if not self.reset_cli.service_is_ready():
                 return None, "the arm_sim node is not running (/arm/reset unavailable)"

@@ -57,3 +57,32 @@ def test_unreachable_or_nan_goal_refused(system, target):
     ok, why = client.reach(target, controller="nops")
     assert not ok and "rejected" in why
     assert sim.sim.episode_id == 0
+
+
+def test_realtime_planner_counts_missed_deadlines_and_still_drives_the_episode(ros_context, tmp_path):
+    from rclpy.parameter import Parameter
+    from arm_sim.node import ArmSimNode
+    from nops_planner.node import NOPSPlannerNode
+    from reach_cli.ros_client import RosClient
+    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="realtime"),
+                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
+                                          Parameter("idle_rate", value=0.0)])
+    planner = NOPSPlannerNode(parameter_overrides=[Parameter("mode", value="realtime"),
+                                                   Parameter("deadline", value=0.006)])
+    spin = Spinner(sim, planner)
+    client = RosClient("test_realtime_client")
+    try:
+        assert client.wait_for_simulator(10.0)
+        ok, res = client.reach(make_target_sets()["A"], controller="nops", timeout=60.0)
+        assert ok, res
+        r = res.result
+        assert r.outcome in ("reached", "timeout") and r.steps > 0
+        assert r.missed_deadlines > 0      # re-plans take longer than a 10 ms period
+        print(f"realtime NOPS to A: {r.outcome} in {r.steps} steps, J={r.cost:+.5f}, "
+              f"{r.missed_deadlines} missed deadlines")
+    finally:
+        client.close()
+        spin.stop()
+        sim.shutdown()
+        for n in (sim, planner):
+            n.destroy_node()
