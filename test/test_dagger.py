@@ -31,6 +31,9 @@ def test_select_states_keeps_the_failed_final_approach():
                           rng=rng)
     assert list(picks[0]) == [0, 8, 16, 24, 32]
     assert set(range(40, 50)) <= set(picks[1]) and 0 in picks[1]
+    around = select_states(np.array([200]), np.array([False]), approach=10, stride=1000, max_states=1000,
+                           rng=rng, closest=np.array([60]))
+    assert list(around[0]) == [0] + list(range(55, 65))
     thin = select_states(np.array([200, 200]), np.array([False, False]), 30, 1, 50, rng)
     assert sum(len(p) for p in thin) == 50
 

@@ -47,15 +47,19 @@ class DaggerOutcome:
 
 
 def select_states(steps: np.ndarray, reached: np.ndarray, approach: int, stride: int,
-                  max_states: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Per episode, the step indices to label: the last `approach` states of an episode that failed,
-    every `stride`-th state otherwise, thinned at random to at most max_states in all."""
+                  max_states: int, rng: np.random.Generator,
+                  closest: Optional[np.ndarray] = None) -> list[np.ndarray]:
+    """Per episode, the step indices to label: every `stride`-th state, plus, for an episode that
+    failed, the `approach` states around its closest approach to the target (where a recovery is
+    needed; default: its last states), thinned at random to at most max_states in all."""
     picks = []
     for b, n in enumerate(steps):
         n = int(n)
         idx = set(range(0, n, stride))
         if not reached[b]:
-            idx |= set(range(max(0, n - approach), n))
+            centre = n - approach // 2 if closest is None else int(closest[b])
+            lo = max(0, min(centre - approach // 2, n - approach))
+            idx |= set(range(lo, min(n, lo + approach)))
         picks.append(np.array(sorted(idx), dtype=int))
     total = sum(len(p) for p in picks)
     if total > max_states:
@@ -76,8 +80,10 @@ def dagger_round(policy: XCSFPolicy, targets: np.ndarray, rng: np.random.Generat
     """One round: roll out, select, relabel; returns (labelled Episodes, round statistics)."""
     p = policy.params
     res = rollout(p, policy, targets, record=True)
-    picks = select_states(res.steps, res.reached, approach, stride, max_states, rng)
     tr = res.trajectories
+    dist = np.linalg.norm(tr.hand - targets[:, None, :], axis=2)
+    closest = np.nanargmin(np.where(np.isnan(dist), np.inf, dist), axis=1)
+    picks = select_states(res.steps, res.reached, approach, stride, max_states, rng, closest=closest)
     items = []
     for b, idx in enumerate(picks):
         if idx.size:
