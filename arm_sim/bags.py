@@ -408,9 +408,14 @@ def _assemble(msgs, path: Path) -> list[Episode]:
         t0, info = infos.get(eid, (None, {}))
         st = states.get(eid, [])
         if not st:
+            # Cut before its first state was flushed: the episode is known, with nothing recorded.
+            target = np.asarray(info.get("target", [math.nan, math.nan]), dtype=float)
+            e2, e6 = np.zeros((0, 2)), np.zeros((0, 6))
+            episodes.append(Episode(episode_id=eid, target=target, controller=info.get("controller", ""),
+                                    policy_version=int(info.get("policy_version", 0)), t=np.zeros(0), q=e2,
+                                    qd=e2, a=e6, hand=e2, hand_velocity=e2, u=e6, info=info, path=str(path)))
             continue
         st.sort(key=lambda x: x[1].step)
-        t0 = st[0][0] if t0 is None else t0
         q = np.array([m.q for _, m in st], dtype=float)
         qd = np.array([m.qd for _, m in st], dtype=float)
         a = np.array([m.activation for _, m in st], dtype=float)

@@ -1,0 +1,74 @@
+"""adaptive-reach bringup: the live system, the four nodes as child processes (Ctrl-C stops them all).
+
+Simulator (realtime by default), NOPS planner, XCSF policy with the shipped policy, CEPS tuner in online
+mode; their logs go to <bag-dir>/logs.  `ros2 launch adaptive_reach adaptive_reach.launch.py` does the
+same on an apt Jazzy install.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--mode", default="realtime", choices=["realtime", "lockstep"], help="simulator mode")
+    p.add_argument("--policy", default="policies/pi0.npz", help="policy file (policy node and tuner)")
+    p.add_argument("--bag-dir", default="bags/live", help="episode bags of the live system")
+    p.add_argument("--no-tuner", action="store_true", help="do not start the tuner")
+    p.add_argument("--loopback", action="store_true", help="keep DDS on this machine (as the tests do)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: Ctrl-C)")
+
+
+def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=None, log_dir=None):
+    """The node processes of the live system (arm_sim, nops_planner, xcsf_policy, ceps_tuner)."""
+    from reach_cli.processes import NodeProcess
+    policy = str(Path(policy).resolve())
+    bag_dir = str(Path(bag_dir).resolve())
+    log_dir = log_dir or Path(bag_dir) / "logs"
+    nodes = [NodeProcess("arm_sim", {"mode": mode, "bag_dir": bag_dir}, env=env, log_dir=log_dir),
+             NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir),
+             NodeProcess("xcsf_policy", {"policy_file": policy}, env=env, log_dir=log_dir)]
+    if tuner:
+        nodes.append(NodeProcess("ceps_tuner", {"policy_file": policy, "online": True,
+                                                "save_dir": str(Path(bag_dir).parent.parent / "policies" /
+                                                                "versions")},
+                                 env=env, log_dir=log_dir))
+    return nodes
+
+
+def run(args) -> int:
+    from reach_cli.processes import loopback_env
+
+    env = loopback_env() if args.loopback else None
+    nodes = start_system(args.mode, args.policy, args.bag_dir, tuner=not args.no_tuner, env=env)
+    print("bringup: " + ", ".join(f"{n.name} (pid {n.pid})" for n in nodes) +
+          f"; logs in {Path(args.bag_dir).resolve() / 'logs'}; Ctrl-C stops", flush=True)
+    stop = {"now": False}
+
+    def handler(signum, frame):
+        stop["now"] = True
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    t0 = time.monotonic()
+    code = 0
+    try:
+        while not stop["now"]:
+            time.sleep(0.2)
+            dead = [n for n in nodes if not n.alive()]
+            if dead:
+                for n in dead:
+                    print(f"bringup: {n.name} exited with code {n.proc.returncode}; its log:\n{n.log()[-2000:]}",
+                          file=sys.stderr)
+                code = 1
+                break
+            if args.duration and time.monotonic() - t0 > args.duration:
+                break
+    finally:
+        for n in reversed(nodes):
+            n.stop()
+        print("bringup: all nodes stopped")
+    return code

@@ -1,0 +1,60 @@
+"""adaptive-reach goal X Y [--controller policy|nops] [--topic]: send a target, print the episode result.
+
+By default a Reach goal to the policy (or planner) node, with the result printed when the episode ends;
+--topic publishes a PointStamped on /goal instead (as RViz's Publish Point does: the policy node drives
+the episode and the tuner, in online mode, queues the target) and waits for the episode's result.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def add_arguments(p) -> None:
+    p.add_argument("x", type=float)
+    p.add_argument("y", type=float)
+    p.add_argument("--controller", default="policy", choices=["policy", "nops"])
+    p.add_argument("--topic", action="store_true", help="publish on /goal instead of a Reach goal")
+    p.add_argument("--timeout", type=float, default=120.0)
+
+
+def describe(r) -> str:
+    return (f"episode {r.episode_id} ({r.controller} v{r.policy_version}) to ({r.target.x:.3f}, {r.target.y:.3f}): "
+            f"{r.outcome}, J={r.cost:+.5f}, duration {r.duration:.2f} s, effort {r.effort:.3g}, "
+            f"final distance {100 * r.final_distance:.1f} cm, missed deadlines {r.missed_deadlines}\n"
+            f"  bag: {r.bag_path}")
+
+
+def run(args) -> int:
+    import rclpy
+
+    from arm_sim import ArmParams
+    from arm_sim.simulator import validate_target
+    from reach_cli.ros_client import RosClient
+
+    target, reason = validate_target(ArmParams(), (args.x, args.y))
+    if target is None:
+        raise ValueError(reason)
+    rclpy.init()
+    client = RosClient("adaptive_reach_goal")
+    try:
+        if args.topic:
+            if not client.wait(lambda: client.goal_pub.get_subscription_count() > 0, 20.0):
+                raise RuntimeError("nobody listens on /goal (is bringup running?)")
+            n = len(client.results)
+            client.publish_goal(target)
+            if not client.wait(lambda: any(r.controller == "policy" and
+                                           math.isclose(r.target.x, target[0], abs_tol=1e-9)
+                                           for r in client.results[n:]), args.timeout):
+                raise TimeoutError("no episode result for the goal")
+            r = [r for r in client.results[n:] if r.controller == "policy"][-1]
+            print(describe(r))
+            return 0 if r.outcome in ("reached", "timeout") else 1
+        ok, res = client.reach(target, controller=args.controller, timeout=args.timeout)
+        if not ok:
+            raise ValueError(f"the {args.controller} node refused the goal ({res})")
+        print(describe(res.result))
+        return 0
+    finally:
+        client.close()
+        rclpy.try_shutdown()

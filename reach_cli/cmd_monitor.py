@@ -1,0 +1,41 @@
+"""adaptive-reach monitor: a live view of episodes (target, controller, policy version, J, reached)
+and of policy updates, until Ctrl-C (or --count episodes)."""
+
+from __future__ import annotations
+
+import time
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--count", type=int, default=0, help="stop after this many episodes (0: Ctrl-C)")
+
+
+def run(args) -> int:
+    import rclpy
+
+    from reach_cli.ros_client import RosClient
+
+    rclpy.init()
+    client = RosClient("adaptive_reach_monitor")
+    seen_r, seen_p = 0, 0
+    print(f"{'time':>8}  {'episode':>7}  {'controller':<11} {'ver':>4}  {'target':>16}  {'J':>9}  outcome", flush=True)
+    t0 = time.monotonic()
+    try:
+        while True:
+            time.sleep(0.05)
+            while seen_p < len(client.parameters):
+                m = client.parameters[seen_p]
+                seen_p += 1
+                print(f"{time.monotonic() - t0:8.1f}  policy version {m.policy_version} ({m.source})", flush=True)
+            while seen_r < len(client.results):
+                r = client.results[seen_r]
+                seen_r += 1
+                print(f"{time.monotonic() - t0:8.1f}  {r.episode_id:>7}  {r.controller:<11} {r.policy_version:>4}  "
+                      f"({r.target.x:+.3f}, {r.target.y:+.3f})  {r.cost:+9.5f}  {r.outcome}", flush=True)
+            if args.count and seen_r >= args.count:
+                return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        client.close()
+        rclpy.try_shutdown()
