@@ -34,7 +34,8 @@ class PolicyEvaluator:
     """Scores parameter vectors of an XCSFPolicy with batched in-process rollouts on the plant model."""
 
     def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
-                 weighting: str = "binary", reference_targets: Optional[np.ndarray] = None):
+                 weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
+                 distance_weight: float = 0.0):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
         if weighting == "share" and reference_targets is None:
@@ -44,6 +45,7 @@ class PolicyEvaluator:
         self.max_batch = int(max_batch)
         self.weighting = weighting
         self.reference_targets = None if reference_targets is None else np.asarray(reference_targets, float)
+        self.distance_weight = float(distance_weight)
         self.episodes = 0
 
     def evaluate(self, thetas: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -58,7 +60,10 @@ class PolicyEvaluator:
             sample = np.repeat(np.arange(n), m)
             tg = np.tile(targets, (n, 1))
             res = rollout(self.params, self.policy.with_samples(thetas[a:b], sample), tg)
-            out[a:b] = res.J.reshape(n, m)
+            # Search cost: J, plus (optionally) a shaping term on the final hand distance that gives the
+            # sparse reward a gradient when no sample reaches; reported costs stay the task's J.
+            cost = res.J + self.distance_weight * np.where(res.reached, 0.0, res.final_distance)
+            out[a:b] = cost.reshape(n, m)
             self.episodes += n * m
         return out
 
@@ -122,7 +127,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          reference_costs: Optional[np.ndarray] = None,
          progress: Optional[Callable] = None, cancel: Optional[Callable[[], bool]] = None,
          var0: Optional[np.ndarray] = None, weighting: str = "binary",
-         reference_targets: Optional[np.ndarray] = None) -> tuple[np.ndarray, SearchResult]:
+         reference_targets: Optional[np.ndarray] = None,
+         distance_weight: float = 0.0) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
@@ -136,7 +142,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     cem = cem or CEMSettings()
     search = SearchSettings(max_iterations=int(max(0, iterations)), time_limit=float(max(0.0, time_limit)),
                             target_selection="active" if method == "lceps-active" else "sweep")
-    evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets)
+    evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets,
+                                distance_weight=distance_weight)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(
