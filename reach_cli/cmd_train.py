@@ -46,6 +46,7 @@ def run(args) -> int:
                          relabel_out=args.relabel_out or str(args.out) + ".relabelled",
                          max_states=args.max_states, on_round=report)
         policy = out.policy
+        print(f"  kept round {policy.provenance['dagger_best_round']} (best success on L, then mean J)")
     else:
         label = f"XCSF training ({args.profile})"
         bar = {}

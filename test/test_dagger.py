@@ -82,3 +82,15 @@ def test_success_does_not_fall_after_a_round(small_case):
     pol.model.fit(X, Y, 20000, rng=np.random.default_rng(4))
     after = rollout(P, pol, targets)
     assert after.reached.sum() >= before.reached.sum()
+
+
+def test_run_dagger_reports_every_round_and_keeps_the_best(small_case, tmp_path):
+    from xcsf_policy.dagger import run_dagger
+    targets, demos, _ = small_case
+    out = run_dagger(P, demos, rounds=1, iterations=5000, iterations_per_round=5000, seed=1, jobs=1,
+                     relabel_out=str(tmp_path / "relabel"), max_states=4, show=False)
+    assert [r["round"] for r in out.rounds] == [0, 1]
+    assert out.rounds[0]["planner_calls"] == 0 and 0 < out.rounds[1]["planner_calls"] <= 4
+    keys = [(r["success_L"], -r["J_mean_L"]) for r in out.rounds]
+    assert out.policy.provenance["dagger_best_round"] == keys.index(max(keys))
+    assert len(bags.read_episodes(tmp_path / "relabel")) == len(out.labelled_episodes)

@@ -6,7 +6,8 @@ the final approach, where cloning fails, and a thinned sample of the rest, at mo
 round), has NOPS compute its near-optimal command at each (cold re-plans from those very states, in
 parallel worker processes), records those episodes with their labels as bags (labeller "nops"), adds
 the pairs to the training set and keeps training the same XCSF on the aggregate (the demonstrations stay
-in it).  Work items carry their states, so labels do not depend on the executor or worker count.
+in it).  The policy returned is the best round's (success on the learning targets, then mean J): more
+rounds are not always better, the GA keeps reshaping the population.  Work items carry their states, so labels do not depend on the executor or worker count.
 """
 
 from __future__ import annotations
@@ -128,6 +129,7 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
     per_round = iterations_per_round or max(20_000, (iterations or 200_000) // 2)
     aggregate = list(demos)
     outcome = DaggerOutcome(policy)
+    best, best_key, best_round = None, None, 0
     executor = parallel.make_executor(jobs, scheduler)
     try:
         for r in range(rounds + 1):
@@ -154,9 +156,15 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
             else:
                 row.update(planner_calls=0, relabel_time_s=0.0)
             outcome.rounds.append(row)
+            # DAgger keeps the best policy of its rounds (Ross et al. pick it on validation): success
+            # on the learning targets first, then mean J.
+            key = (row["success_L"], -row["J_mean_L"])
+            if best_key is None or key > best_key:
+                best, best_key, best_round = policy.copy(), key, r
             if on_round is not None:
                 on_round(row, policy)
     finally:
         executor.shutdown(wait=True)
-    policy.provenance.update({"train_time_s": train_time, "dagger": outcome.rounds})
+    best.provenance.update({"train_time_s": train_time, "dagger": outcome.rounds, "dagger_best_round": best_round})
+    outcome.policy = best
     return outcome
