@@ -17,7 +17,7 @@ def generate_launch_description():
     bag_dir = LaunchConfiguration("bag_dir")
     return LaunchDescription([
         DeclareLaunchArgument("mode", default_value="realtime", description="simulator mode"),
-        DeclareLaunchArgument("policy_file", default_value="policies/pi0.npz", description="policy file"),
+        DeclareLaunchArgument("policy_file", default_value="policies/pi_dagger.npz", description="policy file"),
         DeclareLaunchArgument("bag_dir", default_value="bags/live", description="episode bag folder"),
         Node(package="adaptive_reach", executable="arm_sim", name="arm_sim", output="screen",
              parameters=[{"mode": mode, "bag_dir": bag_dir}]),

@@ -15,7 +15,7 @@ from pathlib import Path
 
 def add_arguments(p) -> None:
     p.add_argument("--mode", default="realtime", choices=["realtime", "lockstep"], help="simulator mode")
-    p.add_argument("--policy", default="policies/pi0.npz", help="policy file (policy node and tuner)")
+    p.add_argument("--policy", default="policies/pi_dagger.npz", help="policy file (policy node and tuner)")
     p.add_argument("--bag-dir", default="bags/live", help="episode bags of the live system")
     p.add_argument("--no-tuner", action="store_true", help="do not start the tuner")
     p.add_argument("--loopback", action="store_true", help="keep DDS on this machine (as the tests do)")

@@ -30,7 +30,7 @@ from .runtime import PolicyRuntime
 
 def default_policy_path() -> str:
     root = os.environ.get("ADAPTIVE_REACH_ROOT", os.getcwd())
-    return str(Path(root) / "policies" / "pi0.npz")
+    return str(Path(root) / "policies" / "pi_dagger.npz")
 
 
 class XCSFPolicyNode(Node):
