@@ -1,0 +1,54 @@
+"""The command line's contracts: names and JSON fields other code and checks rely on."""
+
+import json
+
+import pytest
+
+from conftest import ROOT
+from reach_cli.main import main
+
+
+def test_plan_json_holds_the_contract_fields(tmp_path, capsys):
+    out = tmp_path / "plan.json"
+    assert main(["plan", "0.2", "0.5", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    for key in ("target", "J", "reached", "duration", "effort", "solve_time_s", "commands", "hand", "params"):
+        assert key in d, key
+    assert d["reached"] and len(d["commands"][0]) == 6 and len(d["hand"]) == len(d["commands"]) + 1
+    assert "J=" in capsys.readouterr().out
+
+
+def test_evaluate_json_and_map(tmp_path, capsys):
+    out, png = tmp_path / "ev.json", tmp_path / "map.png"
+    policy = ROOT / "policies" / "pi_dagger.npz"
+    assert main(["evaluate", "--controller", f"policy:{policy}", "--targets", "L", "--json", str(out),
+                 "--map", str(png), "--grid", "9"]) == 0
+    d = json.loads(out.read_text())
+    assert d["n"] == 50 and len(d["episodes"]) == 50
+    for key in ("target", "J", "reached", "duration", "effort", "commands"):
+        assert key in d["episodes"][0], key
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "success" in capsys.readouterr().out
+
+
+def test_unreachable_target_is_a_clear_error(capsys):
+    assert main(["plan", "1.5", "1.5"]) == 1
+    assert "reachable" in capsys.readouterr().err
+
+
+def test_tune_writes_a_policy_and_iteration_costs(tmp_path):
+    out, js = tmp_path / "t.npz", tmp_path / "t.json"
+    policy = ROOT / "policies" / "pi0.npz"
+    assert main(["tune", "--method", "lceps", "--policy", str(policy), "--targets", "A", "--iterations", "2",
+                 "--samples", "10", "--sigma2-init", "0.001", "--out", str(out), "--json", str(js)]) == 0
+    d = json.loads(js.read_text())
+    assert len(d["iterations"]) == 2 and {"best_cost", "mean_cost", "elapsed"} <= set(d["iterations"][0])
+    assert {"targets", "L"} <= set(d["before"]) and {"targets", "L"} <= set(d["after"])
+    from xcsf_policy.policy import XCSFPolicy
+    assert XCSFPolicy.load(out).version == XCSFPolicy.load(policy).version + 1
+
+
+@pytest.mark.parametrize("argv", [["bag", "info", str(ROOT / "bags" / "demos_L" / "demo_00001_x-0015_y+0335")]])
+def test_bag_info_lists_the_episode(argv, capsys):
+    assert main(argv) == 0
+    assert "episode 1" in capsys.readouterr().out
