@@ -1,4 +1,4 @@
-"""Helpers shared by the sub-commands: JSON writing, target parsing, seeds."""
+"""Helpers shared by the sub-commands: JSON writing."""
 
 from __future__ import annotations
 
@@ -38,13 +38,3 @@ def write_json(path, data) -> Path:
         fh.write("\n")
     os.replace(tmp, path)
     return path
-
-
-def parse_xy(text: str) -> np.ndarray:
-    try:
-        xy = np.array([float(v) for v in text.split(",")])
-    except ValueError:
-        raise ValueError(f"{text!r} is not 'X,Y'") from None
-    if xy.shape != (2,):
-        raise ValueError(f"{text!r} is not 'X,Y'")
-    return xy

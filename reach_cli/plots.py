@@ -16,6 +16,16 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    """Lay out, write the PNG (making its folder) and close the figure."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def performance_map(p, targets: np.ndarray, values: np.ndarray, path, title: str,
                     learning: Optional[np.ndarray] = None, relative: bool = False,
                     label: str = "J (lower is better)") -> Path:
@@ -50,12 +60,7 @@ def performance_map(p, targets: np.ndarray, values: np.ndarray, path, title: str
     ax.set_ylabel("y (m)")
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def paths_and_speeds(p, runs: Sequence[tuple[str, list]], path, title: str) -> Path:
@@ -87,12 +92,7 @@ def paths_and_speeds(p, runs: Sequence[tuple[str, list]], path, title: str) -> P
     a2.set_title("speed profiles")
     a2.legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def cost_vs_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path, title: str,
@@ -108,12 +108,7 @@ def cost_vs_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path, tit
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def bar_rounds(rounds: Sequence[int], series: Sequence[tuple[str, Sequence[float]]], path, title: str,
@@ -126,9 +121,4 @@ def bar_rounds(rounds: Sequence[int], series: Sequence[tuple[str, Sequence[float
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
