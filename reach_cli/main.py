@@ -12,6 +12,7 @@ import sys
 # name -> (module in reach_cli, one-line help)
 COMMANDS = {
     "demo": ("cmd_demo", "the main job on its embedded default (what `make demo` runs)"),
+    "reproduce": ("cmd_reproduce", "the paper's pipeline from the shipped data, as a report (partial)"),
     "plan": ("cmd_plan", "closed-loop NOPS to one target in process: plan X Y [--json FILE]"),
     "demos": ("cmd_demos", "NOPS demonstrations as bags: demos --targets L --out bags/demos_L"),
     "train": ("cmd_train", "XCSF policy from demonstration bags: train --bags B --out policies/pi0.npz"),
