@@ -116,20 +116,22 @@ def run(args) -> int:
     for tname in ("A", "B"):
         target = sets[tname][None, :]
         before = evaluate_theta(pid, theta0, target)
-        for method in ("lceps", "gceps"):
+        for label, method, weighting in (("lceps", "lceps", "binary"), ("lceps-share", "lceps", "share"),
+                                         ("gceps", "gceps", "binary")):
             t0 = time.perf_counter()
             theta, sr = tune(pid, method, target, np.random.default_rng(args.seed),
-                             iterations=prof["tune_iterations"], cem=cem)
+                             iterations=prof["tune_iterations"], cem=cem, weighting=weighting,
+                             reference_targets=L)
             t_tune += time.perf_counter() - t0
             after = evaluate_theta(pid, theta, target)
             after_L = evaluate_theta(pid, theta, L)
-            exp2[f"{method}_{tname}"] = {
+            exp2[f"{label}_{tname}"] = {
                 "target_J_before": before["J_mean"], "target_J_after": after["J_mean"],
                 "target_reached_after": after["success"], "L_J_before": before_L["J_mean"],
                 "L_J_after": after_L["J_mean"], "L_success_before": before_L["success"],
                 "L_success_after": after_L["success"], "iterations": sr.iterations,
                 "episodes": sr.total_episodes, "elapsed_s": sr.elapsed}
-            print(f"  {method} on {tname}: J {before['J_mean']:+.5f} -> {after['J_mean']:+.5f}; "
+            print(f"  {label} on {tname}: J {before['J_mean']:+.5f} -> {after['J_mean']:+.5f}; "
                   f"L {before_L['J_mean']:+.5f} -> {after_L['J_mean']:+.5f}", flush=True)
     res["experiment2"] = exp2
     timing["tuning_s"] = t_tune
@@ -162,6 +164,8 @@ def _report(r: dict) -> str:
              "![DAgger minus pi0](map_dagger_minus_pi0.png)", "", "![paths](paths_speeds.png)", "",
              f"DAgger data: {r['dagger']['relabelled_states']} relabelled states, {r['dagger']['samples']} samples.",
              "", "## Experiment 2: adaptation to a new target (Table II)", "",
+             "LCEPS is the paper's (binary mask: every classifier that matched the target's episode); "
+             "LCEPS-SHARE weights each classifier by its share of matches against the L episodes (ours).", "",
              "| method | target | J on target before -> after | reached after | J on L before -> after | "
              "success on L before -> after |", "|---|---|---|---|---|---|"]
     for k, v in e2.items():

@@ -60,7 +60,7 @@ def test_reproduce_quick_writes_the_report_results_and_figures(tmp_path):
     d = json.loads((out / "results.json").read_text())
     assert {"nops_L", "experiment1", "experiment2", "timing", "dagger"} <= set(d)
     assert d["nops_L"]["success"] == 1.0 and d["experiment1"]["dagger_L"]["success"] > 0.8
-    assert {"lceps_A", "gceps_A", "lceps_B", "gceps_B"} == set(d["experiment2"])
+    assert {"lceps_A", "lceps-share_A", "gceps_A", "lceps_B", "lceps-share_B", "gceps_B"} == set(d["experiment2"])
     for png in ("map_pi0.png", "map_dagger.png", "map_dagger_minus_pi0.png", "paths_speeds.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     report = (out / "report.md").read_text()
