@@ -162,15 +162,6 @@ def result_msg(s: EpisodeSummary) -> EpisodeResult:
     return msg
 
 
-def result_summary(msg: EpisodeResult) -> EpisodeSummary:
-    return EpisodeSummary(target=point_xy(msg.target), cost=msg.cost, effort=msg.effort,
-                          duration=msg.duration, reached=msg.reached, steps=msg.steps,
-                          final_distance=msg.final_distance, controller=msg.controller,
-                          policy_version=msg.policy_version, episode_id=msg.episode_id,
-                          missed_deadlines=msg.missed_deadlines, bag_path=msg.bag_path,
-                          outcome=msg.outcome)
-
-
 # ---------------------------------------------------------------------------------------------------
 # Entry points
 # ---------------------------------------------------------------------------------------------------

@@ -64,7 +64,6 @@ class ReachServer:
         self._finalize = finalize
         self.active: Optional[_Active] = None
         self.last_state_episode = 0
-        self.steps_commanded = 0
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
         node.create_subscription(ArmState, "arm/state", self.state_callback, convert.STATE_QOS)
@@ -131,7 +130,7 @@ class ReachServer:
         if not self.reset_cli.service_is_ready() and not self.reset_cli.wait_for_service(timeout_sec=0.0):
             waited_from = time.monotonic()
             while not self.reset_cli.service_is_ready() and time.monotonic() - waited_from < 5.0:
-                await _sleep(self.node, 0.05)
+                await sleep_async(self.node, 0.05)
             if not self.reset_cli.service_is_ready():
                 return None, "the arm_sim node is not running (/arm/reset unavailable)"
         command = command or self._command
@@ -190,7 +189,6 @@ class ReachServer:
         self.command_pub.publish(convert.command_msg(self.node.get_clock().now().to_msg(), u,
                                                      act.controller, self._version(), act.episode_id,
                                                      msg.step))
-        self.steps_commanded += 1
         if act.goal_handle is not None:
             fb = Reach.Feedback()
             fb.distance = float(np.linalg.norm(state["hand"] - act.target))
@@ -208,7 +206,7 @@ class ReachServer:
         act.done.set_result((msg, f"episode {msg.episode_id}: {msg.outcome}"))
 
 
-async def _sleep(node, seconds: float):
+async def sleep_async(node, seconds: float):
     """Await a one-shot timer (no blocking sleep inside callbacks)."""
     fut = Future()
     timer = None

@@ -28,7 +28,7 @@ from std_msgs.msg import UInt32
 from adaptive_reach.action import Adapt
 from adaptive_reach.msg import PolicyParameters
 from arm_sim import convert
-from arm_sim.reach_server import ReachServer, _sleep
+from arm_sim.reach_server import ReachServer, sleep_async
 from xcsf_policy.node import default_policy_path
 from xcsf_policy.policy import PolicyFileError, XCSFPolicy
 
@@ -91,7 +91,7 @@ class CEPSTunerNode(Node):
         th = threading.Thread(target=lambda: box.setdefault("out", _capture(fn)), daemon=True)
         th.start()
         while th.is_alive():
-            await _sleep(self, 0.05)
+            await sleep_async(self, 0.05)
             if feedback is not None:
                 feedback()
         out, exc = box["out"]
@@ -135,7 +135,7 @@ class CEPSTunerNode(Node):
             if self.get_parameter("check_episode").value:
                 start = time.monotonic()
                 while not self.driver.arm_idle() and time.monotonic() - start < 10.0:
-                    await _sleep(self, 0.05)
+                    await sleep_async(self, 0.05)
                 self.check_policy = self.adapter.policy.copy()
                 self.check_policy.set_param_vector(cand.theta)
                 result, message = await self.driver.run_episode(target, self.check_command, "ceps_check")

@@ -11,8 +11,6 @@
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
@@ -103,25 +101,6 @@ class PolicyEvaluator:
         return self.evaluate(np.asarray(theta)[None, :], targets)[0]
 
 
-@dataclass
-class TuneRecord:
-    """What a tuning run did: method, budget, per-iteration costs and before/after evaluations."""
-
-    method: str
-    targets: list
-    iterations: int
-    elapsed: float
-    episodes: int
-    stopped_by: str
-    history: list = field(default_factory=list)
-    before: dict = field(default_factory=dict)
-    after: dict = field(default_factory=dict)
-    settings: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return dict(self.__dict__)
-
-
 def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          iterations: int = 0, time_limit: float = 0.0, cem: Optional[CEMSettings] = None,
          reference_costs: Optional[np.ndarray] = None,
@@ -163,9 +142,3 @@ def evaluate_theta(policy, theta: np.ndarray, targets: np.ndarray) -> dict:
                   np.asarray(targets, dtype=float).reshape(-1, 2))
     return {"J_mean": float(res.J.mean()), "J_std": float(res.J.std()), "success": float(res.reached.mean()),
             "J": res.J.tolist(), "reached": res.reached.tolist(), "duration": res.duration.tolist()}
-
-
-def timed(fn, *args, **kwargs):
-    t = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t

@@ -1,5 +1,4 @@
-"""PNG figures: performance maps over the workspace (the paper's Fig. 3/6), paths and speed profiles,
-cost against computation (Fig. 7).  matplotlib with the Agg backend (no display needed)."""
+"""PNG figures: performance maps over the workspace (the paper's Fig. 3/6), paths and speed profiles.  matplotlib with the Agg backend (no display needed)."""
 
 from __future__ import annotations
 
@@ -92,33 +91,4 @@ def paths_and_speeds(p, runs: Sequence[tuple[str, list]], path, title: str) -> P
     a2.set_title("speed profiles")
     a2.legend(fontsize=8)
     fig.suptitle(title)
-    return _save(plt, fig, path)
-
-
-def cost_vs_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path, title: str,
-                 reference: Optional[tuple[str, float]] = None, ylabel: str = "mean J") -> Path:
-    """Cost against computation time (s) for several methods, with an optional reference line."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.3), dpi=110)
-    for name, t, y in curves:
-        ax.plot(t, y, lw=1.5, label=name)
-    if reference is not None:
-        ax.axhline(reference[1], color="k", ls="--", lw=1, label=reference[0])
-    ax.set_xlabel("computation time (s)")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    return _save(plt, fig, path)
-
-
-def bar_rounds(rounds: Sequence[int], series: Sequence[tuple[str, Sequence[float]]], path, title: str,
-               ylabel: str) -> Path:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
-    for name, ys in series:
-        ax.plot(rounds, ys, marker="o", label=name)
-    ax.set_xlabel("DAgger round")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend(fontsize=8)
     return _save(plt, fig, path)

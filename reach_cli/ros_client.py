@@ -140,6 +140,19 @@ class RosClient:
         return self.results[-1]
 
     # ---- actions and goals ----
+    def _send_goal(self, client, goal, feedback, timeout: float, what: str):
+        """Send an action goal and wait for its result; (accepted, result or message)."""
+        fut = self._call(client.send_goal_async, goal, feedback_callback=feedback)
+        if not self.wait(fut.done, 20.0):
+            raise TimeoutError(f"{what} goal not answered")
+        handle = fut.result()
+        if not handle.accepted:
+            return False, "goal rejected"
+        res_fut = self._call(handle.get_result_async)
+        if not self.wait(res_fut.done, timeout):
+            raise TimeoutError(f"{what} result not received")
+        return True, res_fut.result().result
+
     def reach(self, target, controller: str = "policy", time_limit: float = 0.0,
               feedback: Optional[Callable] = None, timeout: float = 120.0):
         """Send a Reach goal to the policy or the planner node; returns (accepted, result or message)."""
@@ -149,16 +162,7 @@ class RosClient:
         goal = self.types["Reach"].Goal()
         goal.target = self.convert.point(target)
         goal.time_limit = float(time_limit)
-        fut = self._call(client.send_goal_async, goal, feedback_callback=feedback)
-        if not self.wait(fut.done, 20.0):
-            raise TimeoutError("Reach goal not answered")
-        handle = fut.result()
-        if not handle.accepted:
-            return False, "goal rejected"
-        res_fut = self._call(handle.get_result_async)
-        if not self.wait(res_fut.done, timeout):
-            raise TimeoutError("Reach result not received")
-        return True, res_fut.result().result
+        return self._send_goal(client, goal, feedback, timeout, "Reach")
 
     def adapt(self, target, iterations: int = 0, time_limit: float = 0.0, method: str = "lceps",
               feedback: Optional[Callable] = None, timeout: float = 600.0):
@@ -169,16 +173,7 @@ class RosClient:
         goal.iterations = int(iterations)
         goal.time_limit = float(time_limit)
         goal.method = method
-        fut = self._call(self.adapt_cli.send_goal_async, goal, feedback_callback=feedback)
-        if not self.wait(fut.done, 20.0):
-            raise TimeoutError("Adapt goal not answered")
-        handle = fut.result()
-        if not handle.accepted:
-            return False, "goal rejected"
-        res_fut = self._call(handle.get_result_async)
-        if not self.wait(res_fut.done, timeout):
-            raise TimeoutError("Adapt result not received")
-        return True, res_fut.result().result
+        return self._send_goal(self.adapt_cli, goal, feedback, timeout, "Adapt")
 
     def publish_goal(self, target, frame: str = "world"):
         msg = self.types["PointStamped"]()

@@ -71,6 +71,14 @@ def wait_for(predicate, timeout=10.0, period=0.005):
     return predicate()
 
 
+def make_sim(tmp_path, mode="lockstep", **extra):
+    """An ArmSimNode recording under tmp_path/bags, idle states off unless extra says otherwise."""
+    from rclpy.parameter import Parameter
+    from arm_sim.node import ArmSimNode
+    params = {"mode": mode, "bag_dir": str(tmp_path / "bags"), "idle_rate": 0.0, **extra}
+    return ArmSimNode(parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
 @pytest.fixture
 def ros_context():
     """An initialised rclpy context for one test, shut down afterwards."""

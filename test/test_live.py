@@ -2,7 +2,6 @@
 the simulator mid-recording leaving a readable or repairable bag while the other nodes keep running."""
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -10,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from arm_sim import bags, make_target_sets
+from arm_sim import bags
 from conftest import ROOT, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
@@ -44,7 +43,7 @@ def test_play_replays_a_bag_message_for_message(ros_context, tmp_path):
 
 def test_bringup_goal_and_sigkill_of_the_simulator(tmp_path):
     from reach_cli.cmd_bringup import start_system
-    from reach_cli.processes import NodeProcess, loopback_env
+    from reach_cli.processes import loopback_env
     env = loopback_env(domain=150 + os.getpid() % 50)
     nodes = start_system("lockstep", str(ROOT / "policies" / "pi0.npz"), str(tmp_path / "bags" / "live"),
                          tuner=False, env=env)

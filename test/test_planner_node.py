@@ -7,20 +7,16 @@ import numpy as np
 import pytest
 
 from arm_sim import ArmParams, bags, make_target_sets
-from conftest import Spinner, needs_ros
+from conftest import Spinner, make_sim, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 
 
 @pytest.fixture
 def system(ros_context, tmp_path):
-    from rclpy.parameter import Parameter
-    from arm_sim.node import ArmSimNode
     from nops_planner.node import NOPSPlannerNode
     from reach_cli.ros_client import RosClient
-    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="lockstep"),
-                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
-                                          Parameter("idle_rate", value=0.0)])
+    sim = make_sim(tmp_path, mode="lockstep")
     planner = NOPSPlannerNode()
     spin = Spinner(sim, planner)
     client = RosClient("test_planner_client")
@@ -61,12 +57,9 @@ def test_unreachable_or_nan_goal_refused(system, target):
 
 def test_realtime_planner_counts_missed_deadlines_and_still_drives_the_episode(ros_context, tmp_path):
     from rclpy.parameter import Parameter
-    from arm_sim.node import ArmSimNode
     from nops_planner.node import NOPSPlannerNode
     from reach_cli.ros_client import RosClient
-    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="realtime"),
-                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
-                                          Parameter("idle_rate", value=0.0)])
+    sim = make_sim(tmp_path, mode="realtime")
     planner = NOPSPlannerNode(parameter_overrides=[Parameter("mode", value="realtime"),
                                                    Parameter("deadline", value=0.006)])
     spin = Spinner(sim, planner)

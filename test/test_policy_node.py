@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from arm_sim import ArmParams, bags, make_target_sets, rollout
-from conftest import ROOT, Spinner, needs_ros
+from conftest import ROOT, Spinner, make_sim, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 POLICY = ROOT / "policies" / "pi0.npz"
@@ -17,12 +17,9 @@ POLICY = ROOT / "policies" / "pi0.npz"
 @pytest.fixture
 def system(ros_context, tmp_path):
     from rclpy.parameter import Parameter
-    from arm_sim.node import ArmSimNode
     from reach_cli.ros_client import RosClient
     from xcsf_policy.node import XCSFPolicyNode
-    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="lockstep"),
-                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
-                                          Parameter("idle_rate", value=0.0)])
+    sim = make_sim(tmp_path, mode="lockstep")
     pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY)),
                                               Parameter("save_dir", value=str(tmp_path / "saved"))])
     spin = Spinner(sim, pol)

@@ -8,69 +8,37 @@ import pytest
 
 from arm_sim import ArmParams, control_step, start_state
 from arm_sim import bags
-from conftest import Spinner, needs_ros, wait_for
+from conftest import ROS, Spinner, make_sim, needs_ros, wait_for
+
+if ROS:
+    from reach_cli.ros_client import RosClient
+else:
+    RosClient = object
 
 pytestmark = [needs_ros, pytest.mark.ros]
 
 
-def make_sim(rclpy, tmp_path, mode="lockstep", **extra):
-    from rclpy.parameter import Parameter
-    from arm_sim.node import ArmSimNode
-    overrides = [Parameter("mode", value=mode), Parameter("bag_dir", value=str(tmp_path / "bags")),
-                 Parameter("idle_rate", value=0.0)]
-    overrides += [Parameter(k, value=v) for k, v in extra.items()]
-    return ArmSimNode(parameter_overrides=overrides)
-
-
-class Client:
-    """A test-side node: reset service client, command publisher, state/result/refusal subscribers."""
-
-    def __init__(self, rclpy):
-        from std_msgs.msg import String
-        from arm_sim import convert
-        from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
-        from adaptive_reach.srv import ResetArm
-        self.node = rclpy.create_node("test_client")
-        self.states, self.results, self.refusals = [], [], []
-        self.node.create_subscription(ArmState, "arm/state", self.states.append, convert.STATE_QOS)
-        self.node.create_subscription(EpisodeResult, "arm/episode_result", self.results.append,
-                                      convert.RELIABLE)
-        self.node.create_subscription(String, "arm/refused", lambda m: self.refusals.append(m.data),
-                                      convert.RELIABLE)
-        self.pub = self.node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
-        self.reset_cli = self.node.create_client(ResetArm, "arm/reset")
-        self.ResetArm = ResetArm
-        self.convert = convert
-
-    def wait_connected(self):
-        assert self.reset_cli.wait_for_service(timeout_sec=10.0)
-        assert wait_for(lambda: self.pub.get_subscription_count() > 0, 10.0)
+class Client(RosClient):
+    """The command line's ROS client, its commands and resets signed by this test."""
 
     def reset(self, target=(math.nan, math.nan), controller="test"):
-        req = self.ResetArm.Request()
-        req.use_default_start = True
-        req.target = self.convert.point(target)
-        req.controller = controller
-        fut = self.reset_cli.call_async(req)
-        assert wait_for(fut.done, 10.0)
-        return fut.result()
+        return super().reset(target, controller=controller)
 
     def command(self, u, episode_id=0, step=0):
-        self.pub.publish(self.convert.command_msg(self.node.get_clock().now().to_msg(), u, "test",
-                                                  3, episode_id, step))
+        super().command(u, "test", 3, episode_id, step)
 
 
 @pytest.fixture
 def lockstep(ros_context, tmp_path):
-    sim = make_sim(ros_context, tmp_path)
-    client = Client(ros_context)
-    spin = Spinner(sim, client.node)
-    client.wait_connected()
+    sim = make_sim(tmp_path)
+    spin = Spinner(sim)
+    client = Client("test_client")
+    assert client.wait_for_simulator(10.0)
     yield sim, client
+    client.close()
     spin.stop()
     sim.shutdown()
     sim.destroy_node()
-    client.node.destroy_node()
 
 
 def test_reset_gives_the_default_start_and_refuses_unreachable_targets(lockstep):
@@ -158,11 +126,11 @@ def test_preempting_reset_ends_the_running_episode(lockstep):
 
 
 def test_realtime_mode_steps_at_the_control_rate(ros_context, tmp_path):
-    sim = make_sim(ros_context, tmp_path, mode="realtime", control_rate=100.0)
-    client = Client(ros_context)
-    spin = Spinner(sim, client.node)
+    sim = make_sim(tmp_path, mode="realtime", control_rate=100.0)
+    spin = Spinner(sim)
+    client = Client("test_client")
     try:
-        client.wait_connected()
+        assert client.wait_for_simulator(10.0)
         res = client.reset((-0.3, 0.5))
         client.command(np.full(6, 0.02), res.episode_id)
         assert wait_for(lambda: len(client.states) > 5, 5.0)
@@ -176,4 +144,4 @@ def test_realtime_mode_steps_at_the_control_rate(ros_context, tmp_path):
         spin.stop()
         sim.shutdown()
         sim.destroy_node()
-        client.node.destroy_node()
+        client.close()

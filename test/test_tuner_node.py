@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from arm_sim import make_target_sets
-from conftest import ROOT, Spinner, needs_ros
+from conftest import ROOT, Spinner, make_sim, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 POLICY = ROOT / "policies" / "pi0.npz"
@@ -13,15 +13,12 @@ POLICY = ROOT / "policies" / "pi0.npz"
 
 def test_adapt_on_B_improves_and_the_policy_node_reports_the_new_version(ros_context, tmp_path):
     from rclpy.parameter import Parameter
-    from arm_sim.node import ArmSimNode
     from ceps_tuner.node import CEPSTunerNode
     from reach_cli.ros_client import RosClient
     from xcsf_policy.node import XCSFPolicyNode
     from xcsf_policy.policy import XCSFPolicy
 
-    sim = ArmSimNode(parameter_overrides=[Parameter("mode", value="lockstep"),
-                                          Parameter("bag_dir", value=str(tmp_path / "bags")),
-                                          Parameter("idle_rate", value=10.0)])
+    sim = make_sim(tmp_path, mode="lockstep", idle_rate=10.0)
     pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY))])
     tuner = CEPSTunerNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY)),
                                                Parameter("online", value=False),

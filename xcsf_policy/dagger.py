@@ -104,7 +104,7 @@ def dagger_round(policy: XCSFPolicy, targets: np.ndarray, rng: np.random.Generat
         episodes.append(bags.Episode(
             episode_id=eid, target=targets[b].copy(), controller="policy", policy_version=policy.version,
             t=idx * p.dt_control, q=q, qd=qd, a=tr.a[b, idx], hand=tr.hand[b, idx],
-            hand_velocity=hand_velocity(p, q, qd), u=tr.u[b, idx[idx < res.steps[b]]][:max(0, idx.size)],
+            hand_velocity=hand_velocity(p, q, qd), u=tr.u[b, idx],
             labels=labels[b], labeller="nops",
             info={"kind": "dagger_relabel", "steps": idx.tolist()}))
     stats = {"success_L": float(res.reached.mean()), "J_mean_L": float(res.J.mean()),
@@ -133,6 +133,7 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
     executor = parallel.make_executor(jobs, scheduler)
     try:
         for r in range(rounds + 1):
+            stats = {"planner_calls": 0, "relabel_time_s": 0.0}
             if r > 0:
                 labelled, stats = dagger_round(policy, targets, rng, executor, max_states=max_states,
                                                first_id=1000 * r + 1, show=show)
@@ -149,12 +150,8 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
                 policy.provenance["samples"] = int(X.shape[0])
             ev = rollout(p, policy, targets)
             row = {"round": r, "success_L": float(ev.reached.mean()), "J_mean_L": float(ev.J.mean()),
-                   "J_std_L": float(ev.J.std()), "samples": int(samples_from_episodes(p, policy.settings,
-                                                                                       aggregate)[0].shape[0])}
-            if r > 0:
-                row.update(planner_calls=stats["planner_calls"], relabel_time_s=stats["relabel_time_s"])
-            else:
-                row.update(planner_calls=0, relabel_time_s=0.0)
+                   "J_std_L": float(ev.J.std()), "samples": int(policy.provenance["samples"]),
+                   "planner_calls": stats["planner_calls"], "relabel_time_s": stats["relabel_time_s"]}
             outcome.rounds.append(row)
             # DAgger keeps the best policy of its rounds (Ross et al. pick it on validation): success
             # on the learning targets first, then mean J.
