@@ -61,16 +61,23 @@ def run_items(fn: Callable[[Any], Any], items: Iterable[Any], executor: cf.Execu
     """
     items = list(items)
     progress = Progress(len(items), label, enabled=show)
-    futures = {executor.submit(fn, item): i for i, item in enumerate(items)}
     results: list = [None] * len(items)
-    done = 0
     try:
-        for fut in cf.as_completed(futures):
+        if isinstance(executor, SerialExecutor):
+            # One at a time, each result handed on before the next starts: a serial run that is
+            # stopped keeps everything finished so far (its submit() would run them all up front).
+            for i, item in enumerate(items):
+                results[i] = fn(item)
+                if on_result is not None:
+                    on_result(i, results[i])
+                progress.update(i + 1)
+            return results
+        futures = {executor.submit(fn, item): i for i, item in enumerate(items)}
+        for done, fut in enumerate(cf.as_completed(futures), start=1):
             i = futures[fut]
             results[i] = fut.result()
             if on_result is not None:
                 on_result(i, results[i])
-            done += 1
             progress.update(done)
     finally:
         progress.close()
