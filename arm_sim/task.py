@@ -36,11 +36,24 @@ Policy = Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray]
 
 def in_goal(p: ArmParams, state: PlantState, target: np.ndarray) -> np.ndarray:
     """True (B,) where the hand is within goal_radius of target (B, 2) and slower than goal_speed."""
+    return goal_excess(p, state, target)[0]
+
+
+def goal_excess(p: ArmParams, state: PlantState, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(in goal (B,), gap (B,) in m): how far a state is from the goal set G.
+
+    gap = max(0, distance - goal_radius) + (goal_radius / goal_speed) * max(0, speed - goal_speed):
+    0 exactly in G; a speed excess of goal_speed weighs like a distance excess of goal_radius.
+    """
     pos = hand_position(p, state.q)
     vel = hand_velocity(p, state.q, state.qd)
     dist2 = np.sum((pos - target) ** 2, axis=-1)
     speed2 = np.sum(vel ** 2, axis=-1)
-    return (dist2 <= p.goal_radius ** 2) & (speed2 <= p.goal_speed ** 2)
+    inside = (dist2 <= p.goal_radius ** 2) & (speed2 <= p.goal_speed ** 2)
+    dist, speed = np.sqrt(dist2), np.sqrt(speed2)
+    gap = (np.maximum(dist - p.goal_radius, 0.0)
+           + (p.goal_radius / p.goal_speed) * np.maximum(speed - p.goal_speed, 0.0))
+    return inside, np.where(inside, 0.0, gap)
 
 
 def check_targets(p: ArmParams, targets: np.ndarray) -> np.ndarray:
@@ -151,6 +164,8 @@ class RolloutResult:
     final_distance: np.ndarray
     targets: np.ndarray
     trajectories: Optional[Trajectories] = None
+    #: closest approach to the goal set over the episode (m, see goal_excess); 0 where reached
+    goal_gap: Optional[np.ndarray] = None
 
     def summary(self) -> dict:
         """Mean/std of J, success rate and mean duration over the batch."""
@@ -183,6 +198,7 @@ def rollout(p: ArmParams, policy: Policy, targets: np.ndarray, start: Optional[P
     effort = np.zeros(n)
     steps = np.full(n, k_max, dtype=int)
     reached = np.zeros(n, dtype=bool)
+    gap = np.full(n, np.inf)
     if record:
         q_tr = np.full((n, k_max + 1, 2), np.nan)
         qd_tr = np.full((n, k_max + 1, 2), np.nan)
@@ -201,7 +217,8 @@ def rollout(p: ArmParams, policy: Policy, targets: np.ndarray, start: Optional[P
         u = np.clip(np.nan_to_num(u, nan=0.0), 0.0, 1.0)
         sub = control_step(p, sub, u)
         e = np.sum(u * u, axis=1) * dt_c
-        done = in_goal(p, sub, targets[rows])
+        done, g = goal_excess(p, sub, targets[rows])
+        gap[rows] = np.minimum(gap[rows], g)
         J[rows] += disc * (p.alpha * e - p.beta * done)
         effort[rows] += e
         if record:
@@ -222,7 +239,7 @@ def rollout(p: ArmParams, policy: Policy, targets: np.ndarray, start: Optional[P
         hand = hand_position(p, q_tr)
         traj = Trajectories(q_tr, qd_tr, a_tr, hand, u_tr)
     return RolloutResult(J=J, reached=reached, steps=steps, duration=steps * dt_c, effort=effort,
-                         final_distance=final, targets=targets, trajectories=traj)
+                         final_distance=final, targets=targets, trajectories=traj, goal_gap=gap)
 
 
 def episode_cost(p: ArmParams, u: np.ndarray, reached_step: Optional[int]) -> float:

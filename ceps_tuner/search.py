@@ -56,6 +56,8 @@ Evaluate = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Matched = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Progress = Callable[[int, float, float, float], None]
 Cancel = Callable[[], bool]
+#: on_iteration(record, mu_{k+1}): after each iteration, with the updated mean (read-only; copy to keep)
+OnIteration = Callable[["IterationRecord", np.ndarray], None]
 
 
 @dataclass(frozen=True)
@@ -319,7 +321,8 @@ class _Search:
             Distribution(theta0, self.var0)  # raises now, not at run time, on a bad var0
 
     def _loop(self, step, cem: CEM, rng, progress, cancel, episodes0: int,
-              target_costs: np.ndarray, t0: float, track_best_mean: bool) -> SearchResult:
+              target_costs: np.ndarray, t0: float, track_best_mean: bool,
+              on_iteration: OnIteration | None = None) -> SearchResult:
         """Iterate step(cem, rng) -> IterationRecord fields until the budget, or cancel, stops it."""
         s = self.settings
         history, longest, total = [], 0.0, episodes0
@@ -347,6 +350,8 @@ class _Search:
             history.append(record)
             if progress is not None:
                 progress(k, record.best_cost, record.mean_cost, record.elapsed)
+            if on_iteration is not None:
+                on_iteration(record, cem.distribution.mean)
         dist = cem.distribution
         return SearchResult(theta=dist.mean.copy(), var=dist.var.copy(), history=history,
                             iterations=len(history), total_episodes=total,
@@ -371,13 +376,14 @@ class GCEPS(_Search):
         super().__init__(theta0, targets, cem, search, var0)
 
     def run(self, evaluate: Evaluate, rng: np.random.Generator, progress: Progress | None = None,
-            cancel: Cancel | None = None) -> SearchResult:
+            cancel: Cancel | None = None, on_iteration: OnIteration | None = None) -> SearchResult:
         """Run the search from (theta0, var0).
 
         evaluate(thetas (S, D), targets (M, 2)) -> costs (S, M), called once per iteration;
         progress(iteration, best_cost, mean_cost, elapsed) after each iteration (lowest and mean
-        cost of its samples, s since the start); cancel() -> True stops between iterations. All
-        randomness comes from rng.
+        cost of its samples, s since the start); cancel() -> True stops between iterations;
+        on_iteration(record, mu_{k+1}) after each (e.g. to keep snapshots of the mean for a cost-vs-time
+        curve). All randomness comes from rng.
         """
         t0 = time.perf_counter()
         cem = CEM(self.theta0, self.cem_settings, self.var0)
@@ -398,7 +404,7 @@ class GCEPS(_Search):
                     "mean_policy_cost": mean_cost, "n_active": rec.n_active,
                     "n_nonfinite": rec.n_nonfinite, "episodes": costs.size}
 
-        return self._loop(step, cem, rng, progress, cancel, 0, target_costs, t0, True)
+        return self._loop(step, cem, rng, progress, cancel, 0, target_costs, t0, True, on_iteration)
 
 
 class LCEPS(_Search):
@@ -426,15 +432,16 @@ class LCEPS(_Search):
         self.reference_costs = reference_costs
 
     def run(self, evaluate: Evaluate, matched: Matched, rng: np.random.Generator,
-            progress: Progress | None = None, cancel: Cancel | None = None) -> SearchResult:
+            progress: Progress | None = None, cancel: Cancel | None = None,
+            on_iteration: OnIteration | None = None) -> SearchResult:
         """Run the search from (theta0, var0).
 
         matched(theta_mean (D,), target (2,)) -> w (D,) in [0, 1], once per iteration;
         evaluate(thetas (S, D), target[None] (1, 2)) -> costs (S, 1), once per iteration (plus, with
         active selection and reference costs, once before the first with (1, D) and all targets);
         progress(iteration, best_cost, mean_cost, elapsed) after each iteration (lowest and mean
-        cost of its samples, s since the start); cancel() -> True stops between iterations. All
-        randomness comes from rng.
+        cost of its samples, s since the start); cancel() -> True stops between iterations;
+        on_iteration(record, mu_{k+1}) after each. All randomness comes from rng.
         """
         t0 = time.perf_counter()
         s = self.settings
@@ -479,4 +486,4 @@ class LCEPS(_Search):
                     "n_nonfinite": rec.n_nonfinite, "episodes": costs.size + 1}
 
         return self._loop(step, cem, rng, progress, cancel, episodes0, target_costs, t0,
-                          False)
+                          False, on_iteration)

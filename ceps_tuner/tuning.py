@@ -33,7 +33,7 @@ class PolicyEvaluator:
 
     def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
                  weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
-                 distance_weight: float = 0.0):
+                 goal_weight: float = 0.0):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
         if weighting == "share" and reference_targets is None:
@@ -43,7 +43,7 @@ class PolicyEvaluator:
         self.max_batch = int(max_batch)
         self.weighting = weighting
         self.reference_targets = None if reference_targets is None else np.asarray(reference_targets, float)
-        self.distance_weight = float(distance_weight)
+        self.goal_weight = float(goal_weight)
         self.episodes = 0
 
     def evaluate(self, thetas: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -58,9 +58,10 @@ class PolicyEvaluator:
             sample = np.repeat(np.arange(n), m)
             tg = np.tile(targets, (n, 1))
             res = rollout(self.params, self.policy.with_samples(thetas[a:b], sample), tg)
-            # Search cost: J, plus (optionally) a shaping term on the final hand distance that gives the
-            # sparse reward a gradient when no sample reaches; reported costs stay the task's J.
-            cost = res.J + self.distance_weight * np.where(res.reached, 0.0, res.final_distance)
+            # Search cost: J, plus (optionally) goal_weight times the episode's closest approach to the
+            # goal set (m; 0 when it reaches), which gives the sparse reward a gradient when no sample
+            # reaches: passing nearer and slower scores better. Reported costs stay the task's J.
+            cost = res.J + self.goal_weight * res.goal_gap
             out[a:b] = cost.reshape(n, m)
             self.episodes += n * m
         return out
@@ -107,11 +108,14 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          progress: Optional[Callable] = None, cancel: Optional[Callable[[], bool]] = None,
          var0: Optional[np.ndarray] = None, weighting: str = "binary",
          reference_targets: Optional[np.ndarray] = None,
-         distance_weight: float = 0.0) -> tuple[np.ndarray, SearchResult]:
+         goal_weight: float = 0.0, on_iteration: Optional[Callable] = None) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
     Budget: iterations and/or time_limit (seconds); 0 = no limit for that one (one must be set).
+    weighting, reference_targets: LCEPS weights (see WEIGHTINGS). goal_weight: the search cost is
+    J + goal_weight * (closest approach to the goal set, m) so that a target nobody reaches yet still
+    has a gradient (0 = the paper's cost). on_iteration(record, mean): see ceps_tuner.search.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
@@ -122,15 +126,16 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     search = SearchSettings(max_iterations=int(max(0, iterations)), time_limit=float(max(0.0, time_limit)),
                             target_selection="active" if method == "lceps-active" else "sweep")
     evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets,
-                                distance_weight=distance_weight)
+                                goal_weight=goal_weight)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(
-            evaluator.evaluate, rng, progress=progress, cancel=cancel)
+            evaluator.evaluate, rng, progress=progress, cancel=cancel, on_iteration=on_iteration)
     else:
         result = LCEPS(theta0, targets, cem=cem, search=search, var0=var0,
                        reference_costs=reference_costs).run(
-            evaluator.evaluate, evaluator.matched, rng, progress=progress, cancel=cancel)
+            evaluator.evaluate, evaluator.matched, rng, progress=progress, cancel=cancel,
+            on_iteration=on_iteration)
     return result.theta.copy(), result
 
 
@@ -142,3 +147,18 @@ def evaluate_theta(policy, theta: np.ndarray, targets: np.ndarray) -> dict:
                   np.asarray(targets, dtype=float).reshape(-1, 2))
     return {"J_mean": float(res.J.mean()), "J_std": float(res.J.std()), "success": float(res.reached.mean()),
             "J": res.J.tolist(), "reached": res.reached.tolist(), "duration": res.duration.tolist()}
+
+
+def evaluate_thetas(policy, thetas: np.ndarray, targets: np.ndarray) -> dict:
+    """J (S, M) and reached (S, M) of each of S parameter vectors on each target (batched rollouts)."""
+    thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+    s, m = thetas.shape[0], targets.shape[0]
+    J, reached = np.empty((s, m)), np.empty((s, m), dtype=bool)
+    per = max(1, 20000 // m)
+    for a in range(0, s, per):
+        b = min(s, a + per)
+        res = rollout(policy.params, policy.with_samples(thetas[a:b], np.repeat(np.arange(b - a), m)),
+                      np.tile(targets, (b - a, 1)))
+        J[a:b], reached[a:b] = res.J.reshape(b - a, m), res.reached.reshape(b - a, m)
+    return {"J": J, "reached": reached}

@@ -1,11 +1,21 @@
-"""adaptive-reach reproduce [--profile quick|paper] [--out results/RUN] [--seed S]: the paper's pipeline
-from the shipped demonstrations, written as results/<run>/report.md + results.json + PNG figures.
+"""adaptive-reach reproduce [--profile quick|paper] [--out results/RUN] [--seed S]: the paper's three
+experiments end to end from the shipped data, written as results/<run>/report.md + results.json + PNGs.
 
-Stages (each shows progress): NOPS on L read from the shipped bags (nothing shipped is re-planned) ->
-XCSF plain cloning (pi_theta0) -> DAgger from the shipped relabelled states -> experiment 1 (NOPS and
-the policies on L and T, maps, paths and speed profiles) -> experiment 2 (LCEPS vs GCEPS on A and on B,
-on the target and over L) -> a timing table.  This version does not yet run experiment 3 (over T) nor
-NOPS on T (not shipped: some T targets take a minute to plan); the report says so.
+Stages (each shows progress), re-planning nothing that is shipped:
+ 1. NOPS on L and on T, read from the shipped demonstration bags (bags/demos_L, bags/demos_T).
+ 2. XCSF plain cloning of the L demonstrations (pi_theta0, the paper's method).
+ 3. DAgger, round by round, from the shipped relabelled states (bags/dagger_L/round_NN): round r is a
+    policy trained on the demonstrations plus rounds 1..r; the best round (success on L, then J) is
+    "the DAgger policy" of the later stages.
+ 4. Experiment 1: NOPS, pi_theta0 and the DAgger policy on L and T; maps; hand paths and speeds.
+ 5. Experiment 2: adaptation to A and to B: LCEPS (the paper's binary mask), LCEPS-share (ours) and
+    GCEPS with that target alone; the target and L before/after; relative maps.
+ 6. Experiment 3: adaptation over the workspace: GCEPS over T vs LCEPS sweeping T vs active LCEPS, from
+    the DAgger policy and from pi_theta0, at equal episode budgets; J over T and L against tuning time.
+ 7. The timing table and the report.
+
+Every budget is counted in iterations (never wall time), so a rerun with the same seed gives the same
+numbers; the wall times are measured and reported beside them.
 """
 
 from __future__ import annotations
@@ -15,134 +25,345 @@ from pathlib import Path
 
 import numpy as np
 
+#: Sizes and budgets. iterations: XCSF training; exp2_iterations: CEPS iterations per (method, target);
+#: exp3_gceps_iterations: GCEPS iterations over T (N x (M + 1) episodes each); the LCEPS runs of
+#: experiment 3 get the same number of episodes; grid: the map's grid size; goal_weight: the shaping
+#: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's.
 PROFILES = {
-    "quick": {"iterations": 200_000, "tune_iterations": 10, "samples": 100, "grid": 17},
-    "paper": {"iterations": 1_000_000, "tune_iterations": 100, "samples": 100, "grid": 31},
+    "quick": {"iterations": 200_000, "exp2_iterations": 60, "exp3_gceps_iterations": 2, "samples": 100,
+              "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.8},
+    # the test suite's: every stage and figure, small budgets (its numbers mean little)
+    "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
+              "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.8, "exp3_stride": 8},
+    "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
+              "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.8},
 }
+EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-share", "lceps", "share"), ("gceps", "gceps", "binary"))
 
 
 def add_arguments(p) -> None:
     p.add_argument("--profile", default="quick", choices=sorted(PROFILES))
     p.add_argument("--out", default=None, help="output folder (default results/<profile>_<time>)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sigma2-init", type=float, default=0.001,
-                   help="CEPS initial variance (the paper's 0.1 is too wide for these weights)")
+    p.add_argument("--sigma2-init", type=float, default=None,
+                   help="CEPS initial variance (default: the profile's 0.001; the paper's 0.1 is too wide)")
 
 
 def _stage(i, n, text):
     print(f"[reproduce {i}/{n}] {text}", flush=True)
 
 
-def run(args) -> int:
-    from arm_sim import ArmParams, bags, make_target_sets, rollout
-    from arm_sim.progress import Progress
-    from ceps_tuner.cem import CEMSettings
-    from ceps_tuner.tuning import evaluate_theta, tune
-    from reach_cli.common import write_json
-    from reach_cli.evaluation import evaluate_policy, nops_from_demos, workspace_grid
-    from reach_cli.plots import paths_and_speeds, performance_map
-    from xcsf_policy.policy import samples_from_episodes, train_policy
+def _strip(d: dict) -> dict:
+    return {k: v for k, v in d.items() if k != "episodes"}
 
-    prof = PROFILES[args.profile]
+
+class _Trainer:
+    """XCSF training with a progress bar; every call seeded the same way (reproducible)."""
+
+    def __init__(self, p, iterations, seed):
+        self.p, self.iterations, self.seed = p, iterations, seed
+
+    def __call__(self, episodes, label):
+        from arm_sim.progress import Progress
+        from xcsf_policy.policy import train_policy
+        bar = {}
+
+        def progress(i, total):
+            bar.setdefault("b", Progress(total, label)).update(i)
+
+        t0 = time.perf_counter()
+        pol = train_policy(self.p, episodes, iterations=self.iterations,
+                           rng=np.random.default_rng(self.seed), progress=progress)
+        if "b" in bar:
+            bar["b"].close()
+        return pol, time.perf_counter() - t0
+
+
+def run(args) -> int:
+    from arm_sim import ArmParams, bags, make_target_sets
+    from reach_cli.common import write_json
+    from reach_cli.evaluation import nops_from_demos
+
+    prof = dict(PROFILES[args.profile])
+    if args.sigma2_init is not None:
+        prof["sigma2_init"] = args.sigma2_init
     root = Path(__file__).resolve().parent.parent
     out = Path(args.out or f"results/{args.profile}_{time.strftime('%Y%m%d_%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     p = ArmParams()
     sets = make_target_sets(p)
     L, T = sets["L"], sets["T"]
-    res: dict = {"profile": args.profile, "seed": args.seed, "params": p.to_dict(), "settings": prof}
-    timing = {}
-    n = 6
+    res: dict = {"profile": args.profile, "seed": args.seed, "params": p.to_dict(), "settings": prof,
+                 "versions": _versions()}
+    timing: dict = {}
+    n = 7
+    t_start = time.perf_counter()
 
-    _stage(1, n, "NOPS on L from the shipped demonstrations (bags/demos_L)")
+    _stage(1, n, "NOPS on L and T from the shipped demonstrations (bags/demos_L, bags/demos_T)")
     demos = bags.read_episodes(root / "bags" / "demos_L", complete_only=True)
-    nops_L = nops_from_demos(p, demos)
-    res["nops_L"] = {k: v for k, v in nops_L.items() if k != "episodes"}
-    timing["nops_per_trajectory_s"] = nops_L["time_per_trajectory_s"]
+    nops = {"L": nops_from_demos(p, demos)}
+    t_dir = root / "bags" / "demos_T"
+    t_demos = bags.read_episodes(t_dir, complete_only=True) if t_dir.exists() else []
+    if len(t_demos) == len(T):
+        nops["T"] = nops_from_demos(p, _in_order(t_demos, T))
+    else:
+        print(f"  bags/demos_T holds {len(t_demos)} of {len(T)} episodes: NOPS on T left out "
+              f"(make them with: adaptive-reach demos --targets T --out bags/demos_T)", flush=True)
+    res["nops"] = {k: _strip(v) for k, v in nops.items()}
+    timing["nops_per_trajectory_s"] = nops["L"]["time_per_trajectory_s"]
+    if "T" in nops:
+        timing["nops_per_trajectory_T_s"] = nops["T"]["time_per_trajectory_s"]
 
-    _stage(2, n, f"XCSF plain cloning, {prof['iterations']} iterations")
-    rng = np.random.default_rng(args.seed)
-    bar = {}
+    _stage(2, n, f"XCSF plain cloning (pi_theta0), {prof['iterations']} iterations")
+    train = _Trainer(p, prof["iterations"], args.seed)
+    pi0, timing["train_plain_s"] = train(demos, "XCSF plain cloning")
 
-    def progress(i, total):
-        bar.setdefault("b", Progress(total, "XCSF training")).update(i)
+    _stage(3, n, "DAgger round by round from the shipped relabelled states (bags/dagger_L)")
+    rounds, pid, timing["train_dagger_s"] = _dagger_rounds(root, p, demos, pi0, L, T, nops, train)
+    res["dagger_rounds"] = rounds
 
-    t0 = time.perf_counter()
-    pi0 = train_policy(p, demos, iterations=prof["iterations"], rng=rng, progress=progress)
-    bar.pop("b").close()
-    timing["train_plain_s"] = time.perf_counter() - t0
+    _stage(4, n, "experiment 1: NOPS and the policies on L and T, maps, paths and speeds")
+    res["experiment1"], timing["policy_per_trajectory_s"] = _experiment1(p, pi0, pid, L, T, nops, prof, out)
 
-    _stage(3, n, "DAgger: retrained on the demonstrations plus the shipped relabelled states")
-    relabels = bags.read_episodes(root / "bags" / "dagger_L" / "round_01")
-    t0 = time.perf_counter()
-    pid = train_policy(p, demos + relabels, iterations=prof["iterations"], rng=np.random.default_rng(args.seed),
-                       progress=progress)
-    bar.pop("b").close()
-    timing["train_dagger_s"] = time.perf_counter() - t0
-    res["dagger"] = {"relabelled_states": int(sum(len(e.labels) for e in relabels)),
-                     "samples": int(samples_from_episodes(p, pid.settings, demos + relabels)[0].shape[0])}
+    _stage(5, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['exp2_iterations']} iterations each)")
+    res["experiment2"], timing["tuning_exp2_s"] = _experiment2(p, pid, pi0, sets, nops, prof, args.seed, out)
 
-    _stage(4, n, "experiment 1: NOPS and the policies on L and T, maps, paths")
-    exp1 = {}
+    _stage(6, n, f"experiment 3: GCEPS vs LCEPS vs active LCEPS over T "
+                 f"({prof['exp3_gceps_iterations']} GCEPS iterations and the same episodes for LCEPS)")
+    res["experiment3"], timing["tuning_exp3_s"] = _experiment3(p, pid, pi0, L, T, nops, prof, args.seed, out)
+
+    timing["ratio_nops_to_policy"] = timing["nops_per_trajectory_s"] / timing["policy_per_trajectory_s"]
+    timing["total_s"] = time.perf_counter() - t_start
+    res["timing"] = timing
+    _stage(7, n, f"report: {out / 'report.md'}")
+    write_json(out / "results.json", res)
+    (out / "report.md").write_text(_report(res), encoding="utf-8")
+    print(f"wrote {out / 'report.md'}, {out / 'results.json'} and the figures "
+          f"({timing['total_s']:.0f} s in all)")
+    return 0
+
+
+def _versions() -> dict:
+    import numpy
+    import scipy
+    from arm_sim.bags import BAG_FORMAT_VERSION
+    from xcsf_policy.policy import POLICY_FORMAT_VERSION
+    return {"numpy": numpy.__version__, "scipy": scipy.__version__, "bag_format": BAG_FORMAT_VERSION,
+            "policy_format": POLICY_FORMAT_VERSION}
+
+
+def _in_order(episodes, targets):
+    """The episodes sorted to follow targets (matched by target position)."""
+    out = []
+    for t in targets:
+        d = [float(np.linalg.norm(e.target - t)) for e in episodes]
+        i = int(np.argmin(d))
+        if d[i] > 1e-6:
+            raise ValueError(f"no episode for target {t}")
+        out.append(episodes[i])
+    return out
+
+
+def _gap_closed(j_before, j_after, j_ref):
+    """Fraction of the gap J_before - J_ref closed by J_after (1 = reached the reference)."""
+    gap = j_before - j_ref
+    return float((j_before - j_after) / gap) if gap > 0 else float("nan")
+
+
+def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
+    from arm_sim import bags
+    from reach_cli.evaluation import evaluate_policy
+    dirs = sorted((root / "bags" / "dagger_L").glob("round_[0-9][0-9]"))
+    relabels, rounds = [], []
+    candidates = [(0, pi0)]
+
+    def row(r, pol, states, wall):
+        evL, evT = evaluate_policy(pol, L, record=False), evaluate_policy(pol, T, record=False)
+        out = {"round": r, "relabelled_states": states, "train_s": wall,
+               "L": _strip(evL), "T": _strip(evT),
+               "L_J_vs_nops": evL["J_mean"] / nops["L"]["J_mean"]}
+        if "T" in nops:
+            out["T_J_vs_nops"] = evT["J_mean"] / nops["T"]["J_mean"]
+        print(f"  round {r}: L {100 * evL['success']:.0f} % J {evL['J_mean']:+.5f} | "
+              f"T {100 * evT['success']:.0f} % J {evT['J_mean']:+.5f}", flush=True)
+        return out
+
+    rounds.append(row(0, pi0, 0, 0.0))
+    wall_total = 0.0
+    for r, d in enumerate(dirs, start=1):
+        relabels += bags.read_episodes(d)
+        states = int(sum(len(e.labels) for e in relabels))
+        pol, wall = train(demos + relabels, f"DAgger round {r} ({states} relabelled states)")
+        wall_total += wall
+        rounds.append(row(r, pol, states, wall))
+        candidates.append((r, pol))
+    best = max(range(len(rounds)), key=lambda i: (rounds[i]["L"]["success"], -rounds[i]["L"]["J_mean"]))
+    for rr in rounds:
+        rr["chosen"] = rr["round"] == rounds[best]["round"]
+    return rounds, candidates[best][1], wall_total
+
+
+def _experiment1(p, pi0, pid, L, T, nops, prof, out):
+    from arm_sim import rollout
+    from reach_cli.evaluation import evaluate_policy, workspace_grid
+    from reach_cli.plots import paths_and_speeds, performance_map
+    exp1 = {"nops_L": _strip(nops["L"])}
+    if "T" in nops:
+        exp1["nops_T"] = _strip(nops["T"])
+    episodes = {}
     for name, pol in (("pi0", pi0), ("dagger", pid)):
         for tname, tg in (("L", L), ("T", T)):
             ev = evaluate_policy(pol, tg)
-            exp1[f"{name}_{tname}"] = {k: v for k, v in ev.items() if k != "episodes"}
-            if tname == "L":
-                exp1[f"{name}_L_episodes"] = ev["episodes"]
-    timing["policy_per_trajectory_s"] = exp1["pi0_L"]["time_per_trajectory_s"]
+            exp1[f"{name}_{tname}"] = _strip(ev)
+            episodes[(name, tname)] = ev["episodes"]
+    for tname in ("L", "T"):
+        if tname in nops:
+            ref = np.array([e["J"] for e in nops[tname]["episodes"]])
+            for name in ("pi0", "dagger"):
+                J = np.array([e["J"] for e in episodes[(name, tname)]])
+                exp1[f"{name}_{tname}"]["J_vs_nops"] = float(J.mean() / ref.mean())
+                exp1[f"{name}_{tname}"]["worst_targets"] = [
+                    {"target": episodes[(name, tname)][i]["target"], "J": float(J[i]), "nops_J": float(ref[i])}
+                    for i in np.argsort(ref - J)[:5]]
     grid = workspace_grid(p, prof["grid"])
-    maps = {}
-    for name, pol in (("pi0", pi0), ("dagger", pid)):
-        maps[name] = rollout(p, pol, grid).J
+    maps = {name: rollout(p, pol, grid).J for name, pol in (("pi0", pi0), ("dagger", pid))}
+    for name in maps:
         performance_map(p, grid, maps[name], out / f"map_{name}.png", f"{name}: J over the workspace", learning=L)
     performance_map(p, grid, maps["dagger"] - maps["pi0"], out / "map_dagger_minus_pi0.png",
                     "DAgger minus plain cloning", learning=L, relative=True, label="J difference")
+    if "T" in nops:
+        performance_map(p, T, [e["J"] for e in nops["T"]["episodes"]], out / "map_nops.png",
+                        "NOPS: J over the workspace (T)", learning=L)
     pick = [0, 10, 20, 30]
-    paths_and_speeds(p, [("NOPS", [nops_L["episodes"][i] for i in pick]),
-                         ("pi0", [exp1["pi0_L_episodes"][i] for i in pick]),
-                         ("DAgger", [exp1["dagger_L_episodes"][i] for i in pick])],
+    paths_and_speeds(p, [("NOPS", [nops["L"]["episodes"][i] for i in pick]),
+                         ("pi0", [episodes[("pi0", "L")][i] for i in pick]),
+                         ("DAgger", [episodes[("dagger", "L")][i] for i in pick])],
                      out / "paths_speeds.png", "hand paths and speed profiles on four L targets")
-    for k in ("pi0_L_episodes", "dagger_L_episodes"):
-        exp1.pop(k)
-    res["experiment1"] = exp1
+    t0 = time.perf_counter()
+    rollout(p, pi0, L)                                   # the policy's cost per trajectory, unrecorded
+    return exp1, (time.perf_counter() - t0) / len(L)
 
-    _stage(5, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['tune_iterations']} iterations each)")
-    cem = CEMSettings(n_samples=prof["samples"], sigma2_init=args.sigma2_init)
-    exp2 = {}
+
+def _cem(prof):
+    from ceps_tuner.cem import CEMSettings
+    return CEMSettings(n_samples=prof["samples"], sigma2_init=prof["sigma2_init"],
+                       elite_fraction=prof["elite_fraction"])
+
+
+def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
+    from arm_sim import rollout
+    from ceps_tuner.tuning import evaluate_theta, tune
+    from nops_planner.nops import NOPSPlanner
+    from reach_cli.evaluation import workspace_grid
+    from reach_cli.plots import performance_map
+    L = sets["L"]
+    exp2: dict = {"nops": {}}
     theta0 = pid.get_param_vector().copy()
     before_L = evaluate_theta(pid, theta0, L)
+    grid = workspace_grid(p, prof["grid"])
+    map0 = rollout(p, pid, grid).J
     t_tune = 0.0
     for tname in ("A", "B"):
         target = sets[tname][None, :]
+        ref = NOPSPlanner(p).run(target[0])   # one closed-loop NOPS episode: the reference cost
+        exp2["nops"][tname] = {"J": float(ref.J), "reached": bool(ref.reached), "duration": float(ref.duration)}
         before = evaluate_theta(pid, theta0, target)
-        for label, method, weighting in (("lceps", "lceps", "binary"), ("lceps-share", "lceps", "share"),
-                                         ("gceps", "gceps", "binary")):
+        for label, method, weighting in EXP2_METHODS:
             t0 = time.perf_counter()
-            theta, sr = tune(pid, method, target, np.random.default_rng(args.seed),
-                             iterations=prof["tune_iterations"], cem=cem, weighting=weighting,
-                             reference_targets=L)
+            theta, sr = tune(pid, method, target, np.random.default_rng(seed),
+                             iterations=prof["exp2_iterations"], cem=_cem(prof), weighting=weighting,
+                             reference_targets=L, goal_weight=prof["goal_weight"],
+                             progress=_iteration_printer(f"{label} on {tname}", prof["exp2_iterations"]))
             t_tune += time.perf_counter() - t0
             after = evaluate_theta(pid, theta, target)
             after_L = evaluate_theta(pid, theta, L)
             exp2[f"{label}_{tname}"] = {
                 "target_J_before": before["J_mean"], "target_J_after": after["J_mean"],
-                "target_reached_after": after["success"], "L_J_before": before_L["J_mean"],
-                "L_J_after": after_L["J_mean"], "L_success_before": before_L["success"],
-                "L_success_after": after_L["success"], "iterations": sr.iterations,
-                "episodes": sr.total_episodes, "elapsed_s": sr.elapsed}
-            print(f"  {label} on {tname}: J {before['J_mean']:+.5f} -> {after['J_mean']:+.5f}; "
-                  f"L {before_L['J_mean']:+.5f} -> {after_L['J_mean']:+.5f}", flush=True)
-    res["experiment2"] = exp2
-    timing["tuning_s"] = t_tune
-    timing["ratio_nops_to_policy"] = timing["nops_per_trajectory_s"] / timing["policy_per_trajectory_s"]
-    res["timing"] = timing
+                "target_reached_after": after["success"], "nops_J": float(ref.J),
+                "gap_closed": _gap_closed(before["J_mean"], after["J_mean"], float(ref.J)),
+                "L_J_before": before_L["J_mean"], "L_J_after": after_L["J_mean"],
+                "L_J_change": (after_L["J_mean"] - before_L["J_mean"]) / abs(before_L["J_mean"]),
+                "L_success_before": before_L["success"], "L_success_after": after_L["success"],
+                "iterations": sr.iterations, "episodes": sr.total_episodes, "elapsed_s": sr.elapsed}
+            if label != "lceps-share":
+                pol = pid.copy()
+                pol.set_param_vector(theta)
+                performance_map(p, grid, rollout(p, pol, grid).J - map0, out / f"map_{label}_{tname}_minus_dagger.png",
+                                f"{label.upper()} on {tname} minus the DAgger policy", learning=L, relative=True,
+                                label="J difference")
+            e = exp2[f"{label}_{tname}"]
+            print(f"  {label} on {tname}: J {e['target_J_before']:+.5f} -> {e['target_J_after']:+.5f} "
+                  f"(NOPS {ref.J:+.5f}); L {e['L_J_before']:+.5f} -> {e['L_J_after']:+.5f} "
+                  f"({100 * e['L_success_after']:.0f} %)", flush=True)
+    return exp2, t_tune
 
-    _stage(6, n, f"report: {out / 'report.md'}")
-    write_json(out / "results.json", res)
-    (out / "report.md").write_text(_report(res), encoding="utf-8")
-    print(f"wrote {out / 'report.md'}, {out / 'results.json'} and the figures")
-    return 0
+
+def _iteration_printer(label, total):
+    from arm_sim.progress import Progress
+    bar = Progress(total, label)
+
+    def progress(it, best, mean, elapsed):
+        bar.update(it + 1, f"best {best:+.5f} mean {mean:+.5f}")
+        if it + 1 >= total:
+            bar.close()
+    return progress
+
+
+def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
+    from ceps_tuner.tuning import evaluate_thetas, tune
+    from reach_cli.plots import cost_vs_time
+    n_samples = prof["samples"]
+    k_g = prof["exp3_gceps_iterations"]
+    T = T[::prof.get("exp3_stride", 1)]
+    if "T" in nops:
+        nops = {**nops, "T": {**nops["T"], "episodes": nops["T"]["episodes"][::prof.get("exp3_stride", 1)]}}
+    episodes = k_g * (n_samples + 1) * len(T)
+    k_l = int(round(episodes / (n_samples + 2)))      # LCEPS: N samples + the mean + the matched episode
+    ref_T = np.array([e["J"] for e in nops["T"]["episodes"]]) if "T" in nops else None
+    runs = [("gceps", "dagger", "gceps", k_g), ("lceps", "dagger", "lceps", k_l),
+            ("lceps-active", "dagger", "lceps-active", k_l),
+            ("gceps", "pi0", "gceps", k_g), ("lceps-active", "pi0", "lceps-active", k_l)]
+    exp3: dict = {"targets": len(T), "episodes_per_run": episodes, "gceps_iterations": k_g, "lceps_iterations": k_l, "runs": {}}
+    curves: dict = {}
+    t_tune = 0.0
+    for label, start, method, iters in runs:
+        pol = pid if start == "dagger" else pi0
+        every = max(1, iters // 10)
+        snaps = [(0, 0.0, 0, pol.get_param_vector().copy())]
+
+        def keep(record, mean, snaps=snaps, every=every, iters=iters):
+            if (record.iteration + 1) % every == 0 or record.iteration + 1 == iters:
+                snaps.append((record.iteration + 1, record.elapsed, record.total_episodes, mean.copy()))
+
+        t0 = time.perf_counter()
+        _, sr = tune(pol, method, T, np.random.default_rng(seed), iterations=iters, cem=_cem(prof),
+                     reference_costs=ref_T if method == "lceps-active" else None,
+                     goal_weight=prof["goal_weight"], on_iteration=keep,
+                     progress=_iteration_printer(f"{label} over T from {start}", iters))
+        t_tune += time.perf_counter() - t0
+        thetas = np.stack([s[3] for s in snaps])
+        evT, evL = evaluate_thetas(pol, thetas, T), evaluate_thetas(pol, thetas, L)
+        curve = [{"iteration": it, "elapsed_s": el, "episodes": ep, "T_J": float(evT["J"][i].mean()),
+                  "T_success": float(evT["reached"][i].mean()), "L_J": float(evL["J"][i].mean()),
+                  "L_success": float(evL["reached"][i].mean())}
+                 for i, (it, el, ep, _) in enumerate(snaps)]
+        name = f"{label}_from_{start}"
+        exp3["runs"][name] = {"method": method, "start": start, "iterations": sr.iterations,
+                              "episodes": sr.total_episodes, "elapsed_s": sr.elapsed,
+                              "T_J_std_after": float(evT["J"][-1].std()), "L_J_std_after": float(evL["J"][-1].std()),
+                              "curve": curve}
+        curves[f"{label.upper()} from {start}"] = {
+            "T": [(c["elapsed_s"], c["T_J"]) for c in curve], "L": [(c["elapsed_s"], c["L_J"]) for c in curve]}
+        c0, c1 = curve[0], curve[-1]
+        print(f"  {name}: T {c0['T_J']:+.5f} ({100 * c0['T_success']:.0f} %) -> {c1['T_J']:+.5f} "
+              f"({100 * c1['T_success']:.0f} %); L {c0['L_J']:+.5f} -> {c1['L_J']:+.5f} "
+              f"({100 * c1['L_success']:.0f} %) in {sr.elapsed:.0f} s", flush=True)
+    refs = {"L": ("NOPS", nops["L"]["J_mean"])}
+    if ref_T is not None:
+        refs["T"] = ("NOPS", float(ref_T.mean()))
+    cost_vs_time(curves, out / "cost_vs_time.png", "adaptation over the workspace: J against tuning time",
+                 references=refs)
+    return exp3, t_tune
 
 
 def _fmt(d):
@@ -150,35 +371,80 @@ def _fmt(d):
 
 
 def _report(r: dict) -> str:
-    e1, e2, t = r["experiment1"], r["experiment2"], r["timing"]
+    e1, e2, e3, t = r["experiment1"], r["experiment2"], r["experiment3"], r["timing"]
+    s = r["settings"]
     lines = [f"# adaptive_reach reproduction ({r['profile']} profile, seed {r['seed']})", "",
+             f"Total run time {t['total_s']:.0f} s. Settings: {s}.", "",
              "## Experiment 1: generalisation (NOPS vs the learned policies)", "",
-             "| controller | set | J (mean ± std) | success | mean duration |", "|---|---|---|---|---|",
-             f"| NOPS | L | {_fmt(r['nops_L'])} |",
-             f"| pi_theta0 (plain cloning, the paper) | L | {_fmt(e1['pi0_L'])} |",
-             f"| DAgger policy | L | {_fmt(e1['dagger_L'])} |",
-             f"| pi_theta0 | T | {_fmt(e1['pi0_T'])} |",
-             f"| DAgger policy | T | {_fmt(e1['dagger_T'])} |",
-             "| NOPS | T | not computed in this version (not shipped; minutes per target for some) |", "",
-             "![pi0 map](map_pi0.png) ![DAgger map](map_dagger.png)", "",
-             "![DAgger minus pi0](map_dagger_minus_pi0.png)", "", "![paths](paths_speeds.png)", "",
-             f"DAgger data: {r['dagger']['relabelled_states']} relabelled states, {r['dagger']['samples']} samples.",
-             "", "## Experiment 2: adaptation to a new target (Table II)", "",
-             "LCEPS is the paper's (binary mask: every classifier that matched the target's episode); "
-             "LCEPS-SHARE weights each classifier by its share of matches against the L episodes (ours).", "",
-             "| method | target | J on target before -> after | reached after | J on L before -> after | "
-             "success on L before -> after |", "|---|---|---|---|---|---|"]
+             "| controller | set | J (mean ± std) | success | mean duration | J / NOPS J |",
+             "|---|---|---|---|---|---|"]
+    for key, label in (("nops_L", "NOPS"), ("pi0_L", "pi_theta0 (plain cloning, the paper)"),
+                       ("dagger_L", "DAgger policy"), ("nops_T", "NOPS"), ("pi0_T", "pi_theta0"),
+                       ("dagger_T", "DAgger policy")):
+        if key in e1:
+            ratio = e1[key].get("J_vs_nops", 1.0 if key.startswith("nops") else float("nan"))
+            lines.append(f"| {label} | {key[-1]} | {_fmt(e1[key])} | {ratio:.2f} |")
+    if "nops_T" not in e1:
+        lines.append("| NOPS | T | not in this run: bags/demos_T not shipped complete |")
+    lines += ["", "J / NOPS J: the policy's mean J over the NOPS mean J (1 = as good as the planner; J is "
+              "negative when targets are reached, so lower ratios are worse).", "",
+              "![pi0 map](map_pi0.png) ![DAgger map](map_dagger.png)", ""]
+    if "nops_T" in e1:
+        lines += ["![NOPS map](map_nops.png)", ""]
+    lines += ["![DAgger minus pi0](map_dagger_minus_pi0.png)", "", "![paths](paths_speeds.png)", "",
+              "## Closing the imitation gap: DAgger round by round", "",
+              "Round r: XCSF trained on the demonstrations plus the relabelled states of rounds 1..r "
+              "(bags/dagger_L); round 0 is plain cloning.", "",
+              "| round | relabelled states | L success | L J / NOPS | T success | T J / NOPS | chosen |",
+              "|---|---|---|---|---|---|---|"]
+    for rr in r["dagger_rounds"]:
+        tj = f"{rr['T_J_vs_nops']:.2f}" if "T_J_vs_nops" in rr else "-"
+        lines.append(f"| {rr['round']} | {rr['relabelled_states']} | {100 * rr['L']['success']:.0f} % | "
+                     f"{rr['L_J_vs_nops']:.2f} | {100 * rr['T']['success']:.0f} % | {tj} | "
+                     f"{'yes' if rr['chosen'] else ''} |")
+    lines += ["", "## Experiment 2: adaptation to a new target (Table II)", "",
+              "From the DAgger policy. LCEPS is the paper's (binary mask: every classifier that matched the "
+              "target's episode); LCEPS-SHARE weights each classifier by its share of matches against the L "
+              f"episodes (ours). Search cost J + {s['goal_weight']} x (closest approach to the goal set, m); "
+              "every J reported is the task's.", "",
+              "| method | target | J on target before -> after (NOPS) | reached | gap closed | J on L before -> "
+              "after | L change | success on L |", "|---|---|---|---|---|---|---|---|"]
     for k, v in e2.items():
-        method, tname = k.split("_")
-        lines.append(f"| {method.upper()} | {tname} | {v['target_J_before']:+.5f} -> {v['target_J_after']:+.5f} | "
-                     f"{100 * v['target_reached_after']:.0f} % | {v['L_J_before']:+.5f} -> {v['L_J_after']:+.5f} | "
-                     f"{100 * v['L_success_before']:.0f} -> {100 * v['L_success_after']:.0f} % |")
-    lines += ["", "## Experiment 3: adaptation over the workspace", "",
-              "Not run by this version (see the issues).", "",
+        if k == "nops":
+            continue
+        method, tname = k.rsplit("_", 1)
+        lines.append(f"| {method.upper()} | {tname} | {v['target_J_before']:+.5f} -> {v['target_J_after']:+.5f} "
+                     f"({v['nops_J']:+.5f}) | {100 * v['target_reached_after']:.0f} % | "
+                     f"{100 * v['gap_closed']:.0f} % | {v['L_J_before']:+.5f} -> {v['L_J_after']:+.5f} | "
+                     f"{100 * v['L_J_change']:+.1f} % | {100 * v['L_success_before']:.0f} -> "
+                     f"{100 * v['L_success_after']:.0f} % |")
+    lines += ["", "Relative maps (tuned minus the DAgger policy; blue = better):", ""]
+    lines += [f"![{m} {tg}](map_{m}_{tg}_minus_dagger.png)" for tg in ("A", "B") for m in ("lceps", "gceps")]
+    lines += ["", "## Experiment 3: adaptation over the workspace (Table I, Fig. 7)", "",
+              f"Equal budgets of {e3['episodes_per_run']} episodes: GCEPS {e3['gceps_iterations']} iterations "
+              f"over the {e3['targets']} T targets, LCEPS {e3['lceps_iterations']} iterations of one target each.", "",
+              "| method | from | J over T before -> after | success on T | J over L before -> after | "
+              "success on L | wall time |", "|---|---|---|---|---|---|---|"]
+    for name, v in e3["runs"].items():
+        c0, c1 = v["curve"][0], v["curve"][-1]
+        lines.append(f"| {v['method'].upper()} | {v['start']} | {c0['T_J']:+.5f} -> {c1['T_J']:+.5f} ± "
+                     f"{v['T_J_std_after']:.5f} | {100 * c0['T_success']:.0f} -> {100 * c1['T_success']:.0f} % | "
+                     f"{c0['L_J']:+.5f} -> {c1['L_J']:+.5f} | {100 * c0['L_success']:.0f} -> "
+                     f"{100 * c1['L_success']:.0f} % | {v['elapsed_s']:.0f} s |")
+    if "nops_T" in e1:
+        lines.append(f"| NOPS (reference) | - | {e1['nops_T']['J_mean']:+.5f} | "
+                     f"{100 * e1['nops_T']['success']:.0f} % | {e1['nops_L']['J_mean']:+.5f} | "
+                     f"{100 * e1['nops_L']['success']:.0f} % | {t.get('nops_per_trajectory_T_s', 0) * 94:.0f} s "
+                     "planning |")
+    lines += ["", "![cost vs time](cost_vs_time.png)", "",
               "## Timing", "", "| what | figure |", "|---|---|",
-              f"| NOPS per closed-loop trajectory (L) | {t['nops_per_trajectory_s']:.2f} s |",
-              f"| policy per trajectory (batched over L) | {1e3 * t['policy_per_trajectory_s']:.2f} ms |",
-              f"| ratio | {t['ratio_nops_to_policy']:.0f}x |",
-              f"| XCSF training, plain / DAgger | {t['train_plain_s']:.1f} s / {t['train_dagger_s']:.1f} s |",
-              f"| tuning (experiment 2) | {t['tuning_s']:.1f} s |", ""]
+              f"| NOPS per closed-loop trajectory (L) | {t['nops_per_trajectory_s']:.2f} s |"]
+    if "nops_per_trajectory_T_s" in t:
+        lines.append(f"| NOPS per closed-loop trajectory (T) | {t['nops_per_trajectory_T_s']:.2f} s |")
+    lines += [f"| policy per trajectory (batched over L) | {1e3 * t['policy_per_trajectory_s']:.2f} ms |",
+              f"| ratio NOPS / policy | {t['ratio_nops_to_policy']:.0f}x |",
+              f"| XCSF training, plain / all DAgger rounds | {t['train_plain_s']:.1f} s / {t['train_dagger_s']:.1f} s |",
+              f"| tuning, experiment 2 / experiment 3 | {t['tuning_exp2_s']:.0f} s / {t['tuning_exp3_s']:.0f} s |",
+              f"| whole run | {t['total_s']:.0f} s |", "",
+              f"Versions: {r['versions']}.", ""]
     return "\n".join(lines)

@@ -19,6 +19,12 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples", type=int, default=None, help="samples per iteration (paper: 100)")
     p.add_argument("--sigma2-init", type=float, default=None, help="initial variance (paper: 0.1)")
+    p.add_argument("--elite-fraction", type=float, default=None, help="CEM elite fraction rho (paper: 0.8)")
+    p.add_argument("--weighting", default="binary", choices=["binary", "share"],
+                   help="LCEPS classifier weights: binary (the paper) or share (ours: classifiers the L "
+                        "movements use move less)")
+    p.add_argument("--goal-weight", type=float, default=0.0,
+                   help="search cost J + this x closest approach to the goal set (m); 0 = the paper's J")
 
 
 def run(args) -> int:
@@ -39,6 +45,8 @@ def run(args) -> int:
         changes["n_samples"] = args.samples
     if args.sigma2_init is not None:
         changes["sigma2_init"] = args.sigma2_init
+    if args.elite_fraction is not None:
+        changes["elite_fraction"] = args.elite_fraction
     cem = CEMSettings(**changes)
     theta0 = policy.get_param_vector().copy()
     before = {"targets": evaluate_theta(policy, theta0, targets), "L": evaluate_theta(policy, theta0, L)}
@@ -50,7 +58,8 @@ def run(args) -> int:
 
     t0 = time.perf_counter()
     theta, result = tune(policy, args.method, targets, np.random.default_rng(args.seed),
-                         iterations=args.iterations, time_limit=args.time_limit, cem=cem, progress=progress)
+                         iterations=args.iterations, time_limit=args.time_limit, cem=cem, progress=progress,
+                         weighting=args.weighting, reference_targets=L, goal_weight=args.goal_weight)
     elapsed = time.perf_counter() - t0
     after = {"targets": evaluate_theta(policy, theta, targets), "L": evaluate_theta(policy, theta, L)}
     tuned = policy.copy()
@@ -68,6 +77,7 @@ def run(args) -> int:
             "iterations": [{"iteration": r.iteration, "best_cost": r.best_cost, "mean_cost": r.mean_cost,
                             "mean_policy_cost": r.mean_policy_cost, "target": r.target, "elapsed": r.elapsed,
                             "episodes": r.total_episodes} for r in result.history],
-            "before": before, "after": after, "elapsed_s": elapsed, "cem": cem.to_dict()})
+            "before": before, "after": after, "elapsed_s": elapsed, "cem": cem.to_dict(),
+            "weighting": args.weighting, "goal_weight": args.goal_weight})
         print(f"wrote {args.json}")
     return 0

@@ -92,3 +92,28 @@ def paths_and_speeds(p, runs: Sequence[tuple[str, list]], path, title: str) -> P
     a2.legend(fontsize=8)
     fig.suptitle(title)
     return _save(plt, fig, path)
+
+
+def cost_vs_time(curves: dict, path, title: str, references: Optional[dict] = None) -> Path:
+    """Mean J of the tuned policy against tuning wall time, one panel per target set (the paper's Fig. 7).
+
+    curves: {method label: {set name: [(elapsed s, mean J), ...]}}; references: {set name: (label, J)}
+    drawn as dashed horizontal lines (e.g. NOPS).
+    """
+    plt = _plt()
+    sets = sorted({s for c in curves.values() for s in c}, key=lambda s: (s != "T", s))
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.2), dpi=110, squeeze=False)
+    for ax, sname in zip(axes[0], sets):
+        for label, c in curves.items():
+            if sname in c:
+                pts = np.asarray(c[sname], dtype=float)
+                ax.plot(pts[:, 0], pts[:, 1], "-o", ms=3, lw=1.4, label=label)
+        if references and sname in references:
+            rlabel, rj = references[sname]
+            ax.axhline(rj, ls="--", color="k", lw=1.0, label=rlabel)
+        ax.set_xlabel("tuning wall time (s)")
+        ax.set_ylabel(f"mean J over {sname} (lower is better)")
+        ax.set_title(f"{sname}")
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return _save(plt, fig, path)

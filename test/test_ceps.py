@@ -489,3 +489,15 @@ def test_the_core_imports_without_ros():
     code = "import sys, ceps_tuner; sys.exit('rclpy' in sys.modules)"
     root = str(__import__("pathlib").Path(__file__).resolve().parent.parent)
     assert subprocess.run([sys.executable, "-c", code], cwd=root).returncode == 0
+
+
+def test_on_iteration_sees_each_record_and_the_updated_mean():
+    evaluate, targets, _ = linear_policy_problem(np.random.default_rng(31))
+    seen = []
+    res = GCEPS(np.zeros(6), targets, CEMSettings(), SearchSettings(max_iterations=5)).run(
+        evaluate, np.random.default_rng(32), on_iteration=lambda r, mean: seen.append((r, mean.copy())))
+    assert [r for r, _ in seen] == res.history
+    np.testing.assert_array_equal(seen[-1][1], res.theta)
+    # the mean handed over after iteration k is the one iteration k + 1 evaluated
+    for (_, mean), nxt in zip(seen[:-1], res.history[1:]):
+        assert evaluate(mean[None], targets).mean() == pytest.approx(nxt.mean_policy_cost, abs=1e-12)

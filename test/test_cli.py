@@ -54,14 +54,24 @@ def test_bag_info_lists_the_episode(argv, capsys):
     assert "episode 1" in capsys.readouterr().out
 
 
-def test_reproduce_quick_writes_the_report_results_and_figures(tmp_path):
+def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     out = tmp_path / "run"
-    assert main(["reproduce", "--profile", "quick", "--out", str(out)]) == 0
+    assert main(["reproduce", "--profile", "smoke", "--out", str(out)]) == 0
     d = json.loads((out / "results.json").read_text())
-    assert {"nops_L", "experiment1", "experiment2", "timing", "dagger"} <= set(d)
-    assert d["nops_L"]["success"] == 1.0 and d["experiment1"]["dagger_L"]["success"] > 0.8
-    assert {"lceps_A", "lceps-share_A", "gceps_A", "lceps_B", "lceps-share_B", "gceps_B"} == set(d["experiment2"])
-    for png in ("map_pi0.png", "map_dagger.png", "map_dagger_minus_pi0.png", "paths_speeds.png"):
+    assert {"nops", "experiment1", "dagger_rounds", "experiment2", "experiment3", "timing"} <= set(d)
+    assert d["nops"]["L"]["success"] == 1.0
+    chosen = [r for r in d["dagger_rounds"] if r["chosen"]]
+    assert len(chosen) == 1 and chosen[0]["L"]["success"] >= d["dagger_rounds"][0]["L"]["success"]
+    assert d["experiment1"]["dagger_L"]["success"] > 0.8
+    assert {"lceps_A", "lceps-share_A", "gceps_A", "lceps_B", "lceps-share_B", "gceps_B", "nops"} == set(d["experiment2"])
+    runs = d["experiment3"]["runs"]
+    assert {"gceps_from_dagger", "lceps_from_dagger", "lceps-active_from_dagger", "gceps_from_pi0",
+            "lceps-active_from_pi0"} == set(runs)
+    for r in runs.values():   # equal episode budgets, a curve from the start to the end
+        assert r["curve"][0]["episodes"] == 0 and r["curve"][-1]["iteration"] == r["iterations"]
+        assert abs(r["episodes"] - d["experiment3"]["episodes_per_run"]) <= d["settings"]["samples"] + 2 + d["experiment3"]["targets"]
+    for png in ("map_pi0.png", "map_dagger.png", "map_dagger_minus_pi0.png", "paths_speeds.png",
+                "cost_vs_time.png", "map_lceps_B_minus_dagger.png", "map_gceps_A_minus_dagger.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     report = (out / "report.md").read_text()
-    assert "Experiment 1" in report and "Table II" in report
+    assert "Experiment 1" in report and "Table II" in report and "Fig. 7" in report and "round by round" in report

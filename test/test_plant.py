@@ -282,3 +282,27 @@ def test_rollout_batch_rows_and_recording():
     np.testing.assert_allclose(res.trajectories.hand[4], one.trajectories.hand[0], atol=1e-12, equal_nan=True)
     np.testing.assert_allclose(res.trajectories.hand[:, 0], np.tile(P.start_xy, (10, 1)), atol=1e-12)
     assert np.all(in_goal(P, start_state(P, 1), np.array([P.start_xy])))
+
+
+def test_goal_gap_is_the_closest_approach_to_the_goal_set_and_zero_on_reaching():
+    from arm_sim.plant import hand_velocity
+    from arm_sim.task import goal_excess, rollout
+
+    def policy(state, target, rows, k):   # a fixed push: never reaches, passes somewhere
+        return np.tile([0.3, 0.0, 0.2, 0.0, 0.1, 0.0], (state.batch, 1))
+
+    targets = np.array([[0.0, 0.45], [0.1, 0.4]])
+    res = rollout(P, policy, targets, record=True)
+    tr = res.trajectories
+    for b in range(2):
+        k = int(res.steps[b])
+        q, qd = tr.q[b, 1:k + 1], tr.qd[b, 1:k + 1]
+        d = np.linalg.norm(hand_position(P, q) - targets[b], axis=1)
+        v = np.linalg.norm(hand_velocity(P, q, qd), axis=1)
+        gap = np.maximum(d - P.goal_radius, 0) + P.goal_radius / P.goal_speed * np.maximum(v - P.goal_speed, 0)
+        assert res.goal_gap[b] == pytest.approx(gap.min(), rel=1e-12)
+    at_start = PlantState(*(np.repeat(x, 1, axis=0) for x in task_mod.start_state(P, 1)))
+    inside, g = goal_excess(P, at_start, np.array([P.start_xy]))
+    assert inside[0] and g[0] == 0.0
+    far = goal_excess(P, at_start, np.array([[P.start_xy[0] - 0.05, P.start_xy[1]]]))[1][0]
+    assert far == pytest.approx(0.04, abs=1e-9)

@@ -1,0 +1,74 @@
+#!/usr/bin/env python3
+"""CEPS on the real policy: wall time per GCEPS iteration (N = 100 over the 94 T targets) and per LCEPS
+iteration (binary and share weights), and the wall time of the paper's tuning budgets at those rates.
+
+Everything runs in one process on one core with the shipped DAgger policy and the plant model: each
+GCEPS iteration is one batched rollout of N + 1 parameter vectors x 94 targets = 9,494 episodes; an
+LCEPS iteration is the mean policy's recorded episode (the match) plus N + 1 episodes on one target.
+Baseline, measured in the same run: the same 9,494 episodes with a single shared theta (plain
+rollout, no per-episode parameters), i.e. what per-sample theta costs on top of a policy evaluation.
+Run: python benchmarks/bench_ceps_tuning.py [--samples N] [--iterations K] [--policy FILE]
+"""
+
+import argparse
+import time
+
+import _common
+import numpy as np
+
+from arm_sim import ArmParams, make_target_sets, rollout
+from ceps_tuner.cem import CEMSettings
+from ceps_tuner.tuning import tune
+from xcsf_policy.policy import XCSFPolicy
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=100, help="N")
+    ap.add_argument("--iterations", type=int, default=3, help="iterations timed per search")
+    ap.add_argument("--policy", default=str(_common.ROOT / "policies" / "pi_dagger.npz"))
+    args = ap.parse_args()
+    print(f"bench_ceps_tuning: {_common.pin_one_core()}, N = {args.samples}, policy {args.policy}")
+    p = ArmParams()
+    sets = make_target_sets(p)
+    T, L = sets["T"], sets["L"]
+    pol = XCSFPolicy.load(args.policy)
+    n, k = args.samples, args.iterations
+    print(f"policy: {pol.n_classifiers} classifiers, D = {pol.get_param_vector().size}")
+    targets = np.tile(T, (n + 1, 1))
+    rollout(p, pol, T[:4])                                     # warm-up (numba kernels)
+    t0 = time.perf_counter()
+    rollout(p, pol, targets)
+    base = time.perf_counter() - t0
+    cem = CEMSettings(n_samples=n, sigma2_init=0.001)
+
+    def per_iteration(method, tg, **kw):
+        tune(pol, method, tg, np.random.default_rng(0), iterations=1, cem=cem, **kw)   # warm-up
+        t0 = time.perf_counter()
+        _, sr = tune(pol, method, tg, np.random.default_rng(0), iterations=k, cem=cem, **kw)
+        return (time.perf_counter() - t0) / k, sr.total_episodes / k
+
+    g, g_eps = per_iteration("gceps", T)
+    lb, lb_eps = per_iteration("lceps", sets["B"][None])
+    ls, ls_eps = per_iteration("lceps", sets["B"][None], weighting="share", reference_targets=L)
+    lt, lt_eps = per_iteration("lceps", T)
+    rows = [("baseline: 9,494 episodes, one shared theta", base, len(targets), 1.0),
+            ("GCEPS iteration over T (N + 1 thetas x 94)", g, g_eps, g / base),
+            ("LCEPS iteration on B, binary", lb, lb_eps, lb / base),
+            ("LCEPS iteration on B, share (+ 50 L episodes)", ls, ls_eps, ls / base),
+            ("LCEPS iteration sweeping T, binary", lt, lt_eps, lt / base)]
+    print(_common.table([(name, f"{t:.3f}", f"{eps:.0f}", f"{eps / t:.0f}", f"{r:.2f}")
+                         for name, t, eps, r in rows],
+                        ["per iteration", "s", "episodes", "episodes/s", "x baseline"]))
+    print(f"\ngoal: <= 10 s per GCEPS iteration at N = 100 over T on one core: "
+          f"{'met' if g <= 10 else 'NOT met'} ({g:.2f} s)")
+    print("wall time of the paper's budgets at these rates (the paper ran 230 min of tuning):")
+    print(_common.table([("GCEPS, 100 iterations over T", f"{100 * g / 60:.1f}"),
+                         ("LCEPS, one sweep of T (94 iterations)", f"{94 * lt / 60:.1f}"),
+                         ("LCEPS on B, 1,000 iterations (binary)", f"{1000 * lb / 60:.1f}"),
+                         ("LCEPS, the GCEPS-100 episode budget (9,306 iterations)", f"{9306 * lt / 60:.1f}")],
+                        ["budget", "minutes"]))
+
+
+if __name__ == "__main__":
+    main()
