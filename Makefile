@@ -3,12 +3,17 @@ SHELL := /bin/bash
 ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 RUN := cd $(ROOT) && source scripts/env.sh && source scripts/loopback.sh &&
 
-.PHONY: setup demo test test-fast bench clean distclean shell
+.PHONY: setup demo live-demo test test-fast bench clean distclean shell
 
 setup:
 	@bash $(ROOT)/scripts/setup_env.sh
 
+# The main job: the paper's three experiments from the shipped data -> results/quick_<time>/report.md
 demo: setup
+	@$(RUN) adaptive-reach reproduce --profile quick
+
+# The live system on ROS: simulator, planner and policy nodes reaching targets, episodes recorded
+live-demo: setup
 	@$(RUN) adaptive-reach demo
 
 test: setup

@@ -51,6 +51,10 @@ class CEPSTunerNode(Node):
         d("save_dir", "policies/versions", ParameterDescriptor(description="every accepted version goes here"))
         d("seed", 0, ParameterDescriptor(description="seed of the tuner's generator"))
         d("check_episode", True, ParameterDescriptor(description="check candidates by a real episode"))
+        d("weighting", "binary", ParameterDescriptor(
+            description="LCEPS weights: binary (the paper), share (classifiers the L movements use move less) or exclusive (they do not move)"))
+        d("goal_weight", 0.0, ParameterDescriptor(
+            description="search cost J + goal_weight x closest approach to the goal set (m); 0 = the paper's"))
         convert.declare_dataclass_parameters(self, CEMSettings, prefix="cem.")
         cem = convert.dataclass_from_parameters(self, CEMSettings, prefix="cem.")
         path = self.get_parameter("policy_file").value
@@ -59,7 +63,9 @@ class CEPSTunerNode(Node):
         except PolicyFileError as exc:
             raise SystemExit(f"ceps_tuner: cannot start: {exc}") from None
         self.adapter = OnlineAdapter(policy, self.get_parameter("save_dir").value, cem=cem,
-                                     seed=int(self.get_parameter("seed").value))
+                                     seed=int(self.get_parameter("seed").value),
+                                     weighting=self.get_parameter("weighting").value,
+                                     goal_weight=float(self.get_parameter("goal_weight").value))
         self.check_policy = policy.copy()
         self.params_pub = self.create_publisher(PolicyParameters, "policy/parameters", convert.RELIABLE)
         self.create_subscription(UInt32, "policy/version", self.version_callback, convert.LATCHED)

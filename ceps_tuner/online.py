@@ -19,7 +19,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .cem import CEMSettings
-from .tuning import METHODS, PolicyEvaluator, tune
+from .tuning import METHODS, WEIGHTINGS, PolicyEvaluator, tune
 
 
 @dataclass
@@ -45,8 +45,17 @@ class Candidate:
 class OnlineAdapter:
     """Holds the tuner's copy of the policy and turns targets into accepted versions."""
 
-    def __init__(self, policy, save_dir: str | Path, cem: Optional[CEMSettings] = None, seed: int = 0):
+    def __init__(self, policy, save_dir: str | Path, cem: Optional[CEMSettings] = None, seed: int = 0,
+                 weighting: str = "binary", goal_weight: float = 0.0):
+        """weighting, goal_weight: the LCEPS weights and the search-cost shaping (see ceps_tuner.tuning);
+        'share' needs the learning targets L, taken from the policy's plant parameters."""
+        from arm_sim import make_target_sets
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
         self.policy = policy
+        self.weighting = weighting
+        self.goal_weight = float(goal_weight)
+        self.reference_targets = make_target_sets(policy.params)["L"] if weighting != "binary" else None
         self.save_dir = Path(save_dir)
         self.cem = cem or CEMSettings()
         self.rng = np.random.default_rng(seed)
@@ -74,7 +83,8 @@ class OnlineAdapter:
         before = self.model_cost(theta0, target)
         theta, result = tune(self.policy, "lceps" if method == "lceps-active" else method, target[None, :],
                              self.rng, iterations=iterations, time_limit=time_limit, cem=self.cem,
-                             progress=progress, cancel=cancel)
+                             progress=progress, cancel=cancel, weighting=self.weighting,
+                             reference_targets=self.reference_targets, goal_weight=self.goal_weight)
         after = self.model_cost(theta, target)
         if after >= before:
             # The search's mean may end worse than where it started: keep the best evaluated mean.

@@ -25,7 +25,9 @@ METHODS = ("lceps", "gceps", "lceps-active")
 #: 'share' (ours: the classifier's matches on this episode over its matches on this episode plus the
 #: mean policy's episodes to the reference targets, so classifiers every movement uses, near the start,
 #: move little and the rest of the workspace keeps its behaviour).
-WEIGHTINGS = ("binary", "share")
+#: 'exclusive' (ours): 1 only on classifiers this episode matched and none of the reference episodes
+#: did, so the reference targets' episodes (and their costs) stay exactly as they were.
+WEIGHTINGS = ("binary", "share", "exclusive")
 
 
 class PolicyEvaluator:
@@ -33,11 +35,12 @@ class PolicyEvaluator:
 
     def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
                  weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
-                 goal_weight: float = 0.0):
+                 goal_weight: float = 0.0, guard_targets: Optional[np.ndarray] = None,
+                 guard_weight: float = 0.0):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
-        if weighting == "share" and reference_targets is None:
-            raise ValueError("the 'share' weighting needs reference targets (e.g. the learning set L)")
+        if weighting in ("share", "exclusive") and reference_targets is None:
+            raise ValueError(f"the {weighting!r} weighting needs reference targets (e.g. the learning set L)")
         self.policy = policy
         self.params = params or policy.params
         self.max_batch = int(max_batch)
@@ -45,25 +48,38 @@ class PolicyEvaluator:
         self.reference_targets = None if reference_targets is None else np.asarray(reference_targets, float)
         self.goal_weight = float(goal_weight)
         self.episodes = 0
+        # Guard (ours): every candidate also runs on guard_targets, and its search cost grows by
+        # guard_weight x the mean increase of J there over the starting policy's (never a bonus), so a
+        # search on one target pays for what it breaks elsewhere.
+        self.guard_weight = float(guard_weight)
+        self.guard_targets = None
+        if guard_targets is not None and self.guard_weight > 0:
+            self.guard_targets = np.asarray(guard_targets, dtype=float).reshape(-1, 2)
+            self.guard_ref = rollout(self.params, policy, self.guard_targets).J
 
     def evaluate(self, thetas: np.ndarray, targets: np.ndarray) -> np.ndarray:
         thetas = np.asarray(thetas, dtype=float)
         targets = np.asarray(targets, dtype=float).reshape(-1, 2)
         s, m = thetas.shape[0], targets.shape[0]
+        guard = self.guard_targets
+        run = targets if guard is None else np.vstack([targets, guard])
+        mr = run.shape[0]
         out = np.empty((s, m))
-        per = max(1, self.max_batch // m)       # samples per rollout batch
+        per = max(1, self.max_batch // mr)       # samples per rollout batch
         for a in range(0, s, per):
             b = min(s, a + per)
             n = b - a
-            sample = np.repeat(np.arange(n), m)
-            tg = np.tile(targets, (n, 1))
-            res = rollout(self.params, self.policy.with_samples(thetas[a:b], sample), tg)
+            sample = np.repeat(np.arange(n), mr)
+            res = rollout(self.params, self.policy.with_samples(thetas[a:b], sample), np.tile(run, (n, 1)))
             # Search cost: J, plus (optionally) goal_weight times the episode's closest approach to the
             # goal set (m; 0 when it reaches), which gives the sparse reward a gradient when no sample
             # reaches: passing nearer and slower scores better. Reported costs stay the task's J.
-            cost = res.J + self.goal_weight * res.goal_gap
-            out[a:b] = cost.reshape(n, m)
-            self.episodes += n * m
+            cost = (res.J + self.goal_weight * res.goal_gap).reshape(n, mr)
+            out[a:b] = cost[:, :m]
+            if guard is not None:
+                harm = np.maximum(res.J.reshape(n, mr)[:, m:] - self.guard_ref, 0.0).mean(axis=1)
+                out[a:b] += self.guard_weight * harm[:, None]
+            self.episodes += n * mr
         return out
 
     def episode(self, theta: np.ndarray, target: np.ndarray):
@@ -92,8 +108,11 @@ class PolicyEvaluator:
             per_classifier = (own > 0).astype(float)
         else:
             ref = self._match_counts(theta, self.reference_targets).sum(axis=0)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                per_classifier = np.where(own > 0, own / (own + ref), 0.0)
+            if self.weighting == "exclusive":
+                per_classifier = ((own > 0) & (ref == 0)).astype(float)
+            else:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    per_classifier = np.where(own > 0, own / (own + ref), 0.0)
         size = self.policy.model.n_out * (self.policy.model.n_in + 1)
         return np.repeat(per_classifier, size)
 
@@ -108,14 +127,17 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          progress: Optional[Callable] = None, cancel: Optional[Callable[[], bool]] = None,
          var0: Optional[np.ndarray] = None, weighting: str = "binary",
          reference_targets: Optional[np.ndarray] = None,
-         goal_weight: float = 0.0, on_iteration: Optional[Callable] = None) -> tuple[np.ndarray, SearchResult]:
+         goal_weight: float = 0.0, on_iteration: Optional[Callable] = None,
+         guard_targets: Optional[np.ndarray] = None, guard_weight: float = 0.0) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
     Budget: iterations and/or time_limit (seconds); 0 = no limit for that one (one must be set).
     weighting, reference_targets: LCEPS weights (see WEIGHTINGS). goal_weight: the search cost is
     J + goal_weight * (closest approach to the goal set, m) so that a target nobody reaches yet still
-    has a gradient (0 = the paper's cost). on_iteration(record, mean): see ceps_tuner.search.
+    has a gradient (0 = the paper's cost). guard_targets, guard_weight: the search cost also pays
+    guard_weight x the mean rise of J on guard_targets (see PolicyEvaluator). on_iteration(record,
+    mean): see ceps_tuner.search.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
@@ -126,7 +148,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     search = SearchSettings(max_iterations=int(max(0, iterations)), time_limit=float(max(0.0, time_limit)),
                             target_selection="active" if method == "lceps-active" else "sweep")
     evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets,
-                                goal_weight=goal_weight)
+                                goal_weight=goal_weight, guard_targets=guard_targets,
+                                guard_weight=guard_weight)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(

@@ -13,6 +13,11 @@ import time
 from pathlib import Path
 
 
+#: The live tuner's settings: the paper's sigma2_0 = 0.1 is too wide for these weights (it makes the
+#: policy worse within a few iterations; see the README), 0.001 improves it.
+TUNER_DEFAULTS = {"cem.sigma2_init": 0.001}
+
+
 def add_arguments(p) -> None:
     p.add_argument("--mode", default="realtime", choices=["realtime", "lockstep"], help="simulator mode")
     p.add_argument("--policy", default="policies/pi_dagger.npz", help="policy file (policy node and tuner)")
@@ -22,8 +27,11 @@ def add_arguments(p) -> None:
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: Ctrl-C)")
 
 
-def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=None, log_dir=None):
-    """The node processes of the live system (arm_sim, nops_planner, xcsf_policy, ceps_tuner)."""
+def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=None, log_dir=None,
+                 tuner_params: dict | None = None):
+    """The node processes of the live system (arm_sim, nops_planner, xcsf_policy, ceps_tuner).
+
+    tuner_params: extra ROS parameters of the tuner (over TUNER_DEFAULTS)."""
     from reach_cli.processes import NodeProcess
     policy = str(Path(policy).resolve())
     bag_dir = str(Path(bag_dir).resolve())
@@ -32,10 +40,10 @@ def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=N
              NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir),
              NodeProcess("xcsf_policy", {"policy_file": policy}, env=env, log_dir=log_dir)]
     if tuner:
-        nodes.append(NodeProcess("ceps_tuner", {"policy_file": policy, "online": True,
-                                                "save_dir": str(Path(bag_dir).parent.parent / "policies" /
-                                                                "versions")},
-                                 env=env, log_dir=log_dir))
+        params = {"policy_file": policy, "online": True,
+                  "save_dir": str(Path(bag_dir).parent.parent / "policies" / "versions"),
+                  **TUNER_DEFAULTS, **(tuner_params or {})}
+        nodes.append(NodeProcess("ceps_tuner", params, env=env, log_dir=log_dir))
     return nodes
 
 

@@ -31,14 +31,16 @@ import numpy as np
 #: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's.
 PROFILES = {
     "quick": {"iterations": 200_000, "exp2_iterations": 60, "exp3_gceps_iterations": 2, "samples": 100,
-              "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.8},
+              "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
-              "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.8, "exp3_stride": 8},
+              "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
+              "exp3_stride": 8},
     "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
-              "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.8},
+              "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
 }
-EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-share", "lceps", "share"), ("gceps", "gceps", "binary"))
+#: experiment 2's searches: (label, method, LCEPS weighting)
+EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-exclusive", "lceps", "exclusive"), ("gceps", "gceps", "binary"))
 
 
 def add_arguments(p) -> None:
@@ -104,11 +106,13 @@ def run(args) -> int:
     nops = {"L": nops_from_demos(p, demos)}
     t_dir = root / "bags" / "demos_T"
     t_demos = bags.read_episodes(t_dir, complete_only=True) if t_dir.exists() else []
-    if len(t_demos) == len(T):
-        nops["T"] = nops_from_demos(p, _in_order(t_demos, T))
-    else:
-        print(f"  bags/demos_T holds {len(t_demos)} of {len(T)} episodes: NOPS on T left out "
-              f"(make them with: adaptive-reach demos --targets T --out bags/demos_T)", flush=True)
+    if t_demos:
+        idx, eps = _in_order(t_demos, T)
+        nops["T"] = nops_from_demos(p, eps)
+        nops["T"]["indices"], nops["T"]["complete"] = idx, len(idx) == len(T)
+    if len(t_demos) < len(T):
+        print(f"  bags/demos_T holds {len(t_demos)} of {len(T)} episodes: NOPS on T is reported on those "
+              f"(complete them with: adaptive-reach demos --targets T --out bags/demos_T)", flush=True)
     res["nops"] = {k: _strip(v) for k, v in nops.items()}
     timing["nops_per_trajectory_s"] = nops["L"]["time_per_trajectory_s"]
     if "T" in nops:
@@ -153,15 +157,21 @@ def _versions() -> dict:
 
 
 def _in_order(episodes, targets):
-    """The episodes sorted to follow targets (matched by target position)."""
-    out = []
-    for t in targets:
-        d = [float(np.linalg.norm(e.target - t)) for e in episodes]
+    """(indices, episodes): the T indices that have an episode, ascending, and those episodes."""
+    pairs = []
+    for e in episodes:
+        d = np.linalg.norm(targets - e.target, axis=1)
         i = int(np.argmin(d))
         if d[i] > 1e-6:
-            raise ValueError(f"no episode for target {t}")
-        out.append(episodes[i])
-    return out
+            raise ValueError(f"episode to {e.target} is not on a target of the set")
+        pairs.append((i, e))
+    pairs.sort(key=lambda x: x[0])
+    return [i for i, _ in pairs], [e for _, e in pairs]
+
+
+def _vs_nops(J_policy, nops_T):
+    """Mean policy J over mean NOPS J on the targets NOPS has (J_policy over the whole set)."""
+    return float(np.mean(np.asarray(J_policy)[nops_T["indices"]]) / nops_T["J_mean"])
 
 
 def _gap_closed(j_before, j_after, j_ref):
@@ -183,7 +193,7 @@ def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
                "L": _strip(evL), "T": _strip(evT),
                "L_J_vs_nops": evL["J_mean"] / nops["L"]["J_mean"]}
         if "T" in nops:
-            out["T_J_vs_nops"] = evT["J_mean"] / nops["T"]["J_mean"]
+            out["T_J_vs_nops"] = _vs_nops([e["J"] for e in evT["episodes"]], nops["T"])
         print(f"  round {r}: L {100 * evL['success']:.0f} % J {evL['J_mean']:+.5f} | "
               f"T {100 * evT['success']:.0f} % J {evT['J_mean']:+.5f}", flush=True)
         return out
@@ -218,12 +228,13 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
             episodes[(name, tname)] = ev["episodes"]
     for tname in ("L", "T"):
         if tname in nops:
+            idx = nops[tname].get("indices", list(range(len(nops[tname]["episodes"]))))
             ref = np.array([e["J"] for e in nops[tname]["episodes"]])
             for name in ("pi0", "dagger"):
-                J = np.array([e["J"] for e in episodes[(name, tname)]])
+                J = np.array([e["J"] for e in episodes[(name, tname)]])[idx]
                 exp1[f"{name}_{tname}"]["J_vs_nops"] = float(J.mean() / ref.mean())
                 exp1[f"{name}_{tname}"]["worst_targets"] = [
-                    {"target": episodes[(name, tname)][i]["target"], "J": float(J[i]), "nops_J": float(ref[i])}
+                    {"target": episodes[(name, tname)][idx[i]]["target"], "J": float(J[i]), "nops_J": float(ref[i])}
                     for i in np.argsort(ref - J)[:5]]
     grid = workspace_grid(p, prof["grid"])
     maps = {name: rollout(p, pol, grid).J for name, pol in (("pi0", pi0), ("dagger", pid))}
@@ -231,7 +242,7 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
         performance_map(p, grid, maps[name], out / f"map_{name}.png", f"{name}: J over the workspace", learning=L)
     performance_map(p, grid, maps["dagger"] - maps["pi0"], out / "map_dagger_minus_pi0.png",
                     "DAgger minus plain cloning", learning=L, relative=True, label="J difference")
-    if "T" in nops:
+    if "T" in nops and nops["T"]["complete"]:
         performance_map(p, T, [e["J"] for e in nops["T"]["episodes"]], out / "map_nops.png",
                         "NOPS: J over the workspace (T)", learning=L)
     pick = [0, 10, 20, 30]
@@ -247,7 +258,7 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
 def _cem(prof):
     from ceps_tuner.cem import CEMSettings
     return CEMSettings(n_samples=prof["samples"], sigma2_init=prof["sigma2_init"],
-                       elite_fraction=prof["elite_fraction"])
+                       elite_fraction=prof["elite_fraction"], sigma2_noise=prof["sigma2_noise"])
 
 
 def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
@@ -285,12 +296,11 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
                 "L_J_change": (after_L["J_mean"] - before_L["J_mean"]) / abs(before_L["J_mean"]),
                 "L_success_before": before_L["success"], "L_success_after": after_L["success"],
                 "iterations": sr.iterations, "episodes": sr.total_episodes, "elapsed_s": sr.elapsed}
-            if label != "lceps-share":
-                pol = pid.copy()
-                pol.set_param_vector(theta)
-                performance_map(p, grid, rollout(p, pol, grid).J - map0, out / f"map_{label}_{tname}_minus_dagger.png",
-                                f"{label.upper()} on {tname} minus the DAgger policy", learning=L, relative=True,
-                                label="J difference")
+            pol = pid.copy()
+            pol.set_param_vector(theta)
+            performance_map(p, grid, rollout(p, pol, grid).J - map0, out / f"map_{label}_{tname}_minus_dagger.png",
+                            f"{label.upper()} on {tname} minus the DAgger policy", learning=L, relative=True,
+                            label="J difference")
             e = exp2[f"{label}_{tname}"]
             print(f"  {label} on {tname}: J {e['target_J_before']:+.5f} -> {e['target_J_after']:+.5f} "
                   f"(NOPS {ref.J:+.5f}); L {e['L_J_before']:+.5f} -> {e['L_J_after']:+.5f} "
@@ -314,12 +324,15 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
     from reach_cli.plots import cost_vs_time
     n_samples = prof["samples"]
     k_g = prof["exp3_gceps_iterations"]
-    T = T[::prof.get("exp3_stride", 1)]
-    if "T" in nops:
-        nops = {**nops, "T": {**nops["T"], "episodes": nops["T"]["episodes"][::prof.get("exp3_stride", 1)]}}
+    stride = prof.get("exp3_stride", 1)
+    ref_T = None
+    if "T" in nops:      # NOPS's J per T target, NaN where not planned (the active prior then uses the largest gap)
+        ref_T = np.full(len(T), np.nan)
+        ref_T[nops["T"]["indices"]] = [e["J"] for e in nops["T"]["episodes"]]
+        ref_T = ref_T[::stride]
+    T = T[::stride]
     episodes = k_g * (n_samples + 1) * len(T)
     k_l = int(round(episodes / (n_samples + 2)))      # LCEPS: N samples + the mean + the matched episode
-    ref_T = np.array([e["J"] for e in nops["T"]["episodes"]]) if "T" in nops else None
     runs = [("gceps", "dagger", "gceps", k_g), ("lceps", "dagger", "lceps", k_l),
             ("lceps-active", "dagger", "lceps-active", k_l),
             ("gceps", "pi0", "gceps", k_g), ("lceps-active", "pi0", "lceps-active", k_l)]
@@ -359,7 +372,7 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
               f"({100 * c1['T_success']:.0f} %); L {c0['L_J']:+.5f} -> {c1['L_J']:+.5f} "
               f"({100 * c1['L_success']:.0f} %) in {sr.elapsed:.0f} s", flush=True)
     refs = {"L": ("NOPS", nops["L"]["J_mean"])}
-    if ref_T is not None:
+    if ref_T is not None and np.isfinite(ref_T).all():
         refs["T"] = ("NOPS", float(ref_T.mean()))
     cost_vs_time(curves, out / "cost_vs_time.png", "adaptation over the workspace: J against tuning time",
                  references=refs)
@@ -378,18 +391,20 @@ def _report(r: dict) -> str:
              "## Experiment 1: generalisation (NOPS vs the learned policies)", "",
              "| controller | set | J (mean ± std) | success | mean duration | J / NOPS J |",
              "|---|---|---|---|---|---|"]
+    nt = r["nops"].get("T", {})
+    nops_t_label = "NOPS" if nt.get("complete") else f"NOPS (on {nt.get('n', 0)} of 94 targets)"
     for key, label in (("nops_L", "NOPS"), ("pi0_L", "pi_theta0 (plain cloning, the paper)"),
-                       ("dagger_L", "DAgger policy"), ("nops_T", "NOPS"), ("pi0_T", "pi_theta0"),
+                       ("dagger_L", "DAgger policy"), ("nops_T", nops_t_label), ("pi0_T", "pi_theta0"),
                        ("dagger_T", "DAgger policy")):
         if key in e1:
             ratio = e1[key].get("J_vs_nops", 1.0 if key.startswith("nops") else float("nan"))
             lines.append(f"| {label} | {key[-1]} | {_fmt(e1[key])} | {ratio:.2f} |")
     if "nops_T" not in e1:
-        lines.append("| NOPS | T | not in this run: bags/demos_T not shipped complete |")
+        lines.append("| NOPS | T | not in this run: bags/demos_T not shipped |")
     lines += ["", "J / NOPS J: the policy's mean J over the NOPS mean J (1 = as good as the planner; J is "
-              "negative when targets are reached, so lower ratios are worse).", "",
+              "negative when targets are reached, so lower ratios are worse), on the targets NOPS was run on.", "",
               "![pi0 map](map_pi0.png) ![DAgger map](map_dagger.png)", ""]
-    if "nops_T" in e1:
+    if nt.get("complete"):
         lines += ["![NOPS map](map_nops.png)", ""]
     lines += ["![DAgger minus pi0](map_dagger_minus_pi0.png)", "", "![paths](paths_speeds.png)", "",
               "## Closing the imitation gap: DAgger round by round", "",
@@ -404,9 +419,10 @@ def _report(r: dict) -> str:
                      f"{'yes' if rr['chosen'] else ''} |")
     lines += ["", "## Experiment 2: adaptation to a new target (Table II)", "",
               "From the DAgger policy. LCEPS is the paper's (binary mask: every classifier that matched the "
-              "target's episode); LCEPS-SHARE weights each classifier by its share of matches against the L "
-              f"episodes (ours). Search cost J + {s['goal_weight']} x (closest approach to the goal set, m); "
-              "every J reported is the task's.", "",
+              "target's episode); LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
+              "episode and none of the L episodes, so every L episode stays exactly as it was. Search cost "
+              f"J + {s['goal_weight']} x (closest approach to the goal set, m); every J reported is the task's.",
+              "",
               "| method | target | J on target before -> after (NOPS) | reached | gap closed | J on L before -> "
               "after | L change | success on L |", "|---|---|---|---|---|---|---|---|"]
     for k, v in e2.items():
@@ -419,7 +435,8 @@ def _report(r: dict) -> str:
                      f"{100 * v['L_J_change']:+.1f} % | {100 * v['L_success_before']:.0f} -> "
                      f"{100 * v['L_success_after']:.0f} % |")
     lines += ["", "Relative maps (tuned minus the DAgger policy; blue = better):", ""]
-    lines += [f"![{m} {tg}](map_{m}_{tg}_minus_dagger.png)" for tg in ("A", "B") for m in ("lceps", "gceps")]
+    lines += [f"![{m} {tg}](map_{m}_{tg}_minus_dagger.png)" for tg in ("A", "B")
+              for m in ("lceps", "lceps-exclusive", "gceps")]
     lines += ["", "## Experiment 3: adaptation over the workspace (Table I, Fig. 7)", "",
               f"Equal budgets of {e3['episodes_per_run']} episodes: GCEPS {e3['gceps_iterations']} iterations "
               f"over the {e3['targets']} T targets, LCEPS {e3['lceps_iterations']} iterations of one target each.", "",
@@ -431,7 +448,7 @@ def _report(r: dict) -> str:
                      f"{v['T_J_std_after']:.5f} | {100 * c0['T_success']:.0f} -> {100 * c1['T_success']:.0f} % | "
                      f"{c0['L_J']:+.5f} -> {c1['L_J']:+.5f} | {100 * c0['L_success']:.0f} -> "
                      f"{100 * c1['L_success']:.0f} % | {v['elapsed_s']:.0f} s |")
-    if "nops_T" in e1:
+    if nt.get("complete"):
         lines.append(f"| NOPS (reference) | - | {e1['nops_T']['J_mean']:+.5f} | "
                      f"{100 * e1['nops_T']['success']:.0f} % | {e1['nops_L']['J_mean']:+.5f} | "
                      f"{100 * e1['nops_L']['success']:.0f} % | {t.get('nops_per_trajectory_T_s', 0) * 94:.0f} s "

@@ -20,9 +20,9 @@ def add_arguments(p) -> None:
     p.add_argument("--samples", type=int, default=None, help="samples per iteration (paper: 100)")
     p.add_argument("--sigma2-init", type=float, default=None, help="initial variance (paper: 0.1)")
     p.add_argument("--elite-fraction", type=float, default=None, help="CEM elite fraction rho (paper: 0.8)")
-    p.add_argument("--weighting", default="binary", choices=["binary", "share"],
-                   help="LCEPS classifier weights: binary (the paper) or share (ours: classifiers the L "
-                        "movements use move less)")
+    p.add_argument("--weighting", default="binary", choices=["binary", "share", "exclusive"],
+                   help="LCEPS classifier weights: binary (the paper), share or exclusive (ours: classifiers the L "
+                        "movements use move less, or not at all)")
     p.add_argument("--goal-weight", type=float, default=0.0,
                    help="search cost J + this x closest approach to the goal set (m); 0 = the paper's J")
 

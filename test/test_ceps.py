@@ -501,3 +501,42 @@ def test_on_iteration_sees_each_record_and_the_updated_mean():
     # the mean handed over after iteration k is the one iteration k + 1 evaluated
     for (_, mean), nxt in zip(seen[:-1], res.history[1:]):
         assert evaluate(mean[None], targets).mean() == pytest.approx(nxt.mean_policy_cost, abs=1e-12)
+
+
+def test_exclusive_lceps_leaves_every_reference_episode_exactly_as_it_was():
+    from pathlib import Path
+    from arm_sim import ArmParams, make_target_sets, rollout
+    from ceps_tuner.tuning import evaluate_thetas, tune
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(Path(__file__).resolve().parent.parent / "policies" / "pi_dagger.npz")
+    sets = make_target_sets(ArmParams())
+    L, B = sets["L"][::5], sets["B"][None]
+    theta0 = pol.get_param_vector().copy()
+    theta, res = tune(pol, "lceps", B, np.random.default_rng(3), iterations=3,
+                      cem=CEMSettings(n_samples=10, sigma2_init=0.01), weighting="exclusive",
+                      reference_targets=L, goal_weight=0.2)
+    assert res.iterations == 3 and all(r.n_active > 0 for r in res.history)
+    assert not np.array_equal(theta, theta0)              # B's own classifiers moved
+    before, after = evaluate_thetas(pol, theta0, L), evaluate_thetas(pol, theta, L)
+    np.testing.assert_array_equal(after["J"], before["J"])  # and no L episode changed at all
+    tuned = pol.copy()
+    tuned.set_param_vector(theta)
+    assert rollout(pol.params, tuned, B).J[0] != rollout(pol.params, pol, B).J[0]
+
+
+def test_guard_adds_the_mean_rise_of_J_on_the_guard_targets_and_nothing_for_the_start():
+    from pathlib import Path
+    from arm_sim import ArmParams, make_target_sets
+    from ceps_tuner.tuning import PolicyEvaluator, evaluate_thetas
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(Path(__file__).resolve().parent.parent / "policies" / "pi_dagger.npz")
+    sets = make_target_sets(ArmParams())
+    guard, B = sets["L"][::10], sets["B"][None]
+    theta0 = pol.get_param_vector()
+    thetas = np.stack([theta0, theta0 + np.random.default_rng(4).normal(0, 0.3, theta0.size)])
+    plain = PolicyEvaluator(pol, goal_weight=0.2).evaluate(thetas, B)
+    guarded = PolicyEvaluator(pol, goal_weight=0.2, guard_targets=guard, guard_weight=10.0).evaluate(thetas, B)
+    J = evaluate_thetas(pol, thetas, guard)["J"]
+    harm = np.maximum(J - J[0], 0.0).mean(axis=1)
+    assert harm[0] == 0.0 and harm[1] > 0.0
+    np.testing.assert_allclose(guarded, plain + 10.0 * harm[:, None], rtol=0, atol=1e-12)

@@ -2,6 +2,7 @@
 the simulator mid-recording leaving a readable or repairable bag while the other nodes keep running."""
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -79,6 +80,47 @@ def test_bringup_goal_and_sigkill_of_the_simulator(tmp_path):
         assert eps[0].steps > 0, "chunks flushed before the kill must be readable"
         repaired = bags.repair_bag(newest)
         assert (repaired / "metadata.yaml").exists()
+    finally:
+        for n in nodes:
+            n.stop()
+
+
+def _goal(env, *argv, timeout=120):
+    out = subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", *argv, "--timeout", str(timeout)],
+                         env=env, capture_output=True, text=True, timeout=timeout + 60, cwd=ROOT)
+    assert out.returncode == 0, out.stderr + out.stdout
+    m = re.search(r"\((\w+) v(\d+)\).*J=([-+0-9.e]+)", out.stdout)
+    assert m, out.stdout
+    return m.group(1), int(m.group(2)), float(m.group(3))
+
+
+def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
+    """The live system end to end: goals to A and B on /goal; the tuner adapts to B online, the
+    policy node reports the new version, and the next episode to B costs less."""
+    from reach_cli.cmd_bringup import start_system
+    from reach_cli.processes import loopback_env
+    env = loopback_env(domain=100 + os.getpid() % 50)
+    bag_dir = tmp_path / "bags" / "live"
+    versions = tmp_path / "policies" / "versions"
+    nodes = start_system("lockstep", str(ROOT / "policies" / "pi_dagger.npz"), str(bag_dir), env=env,
+                         tuner_params={"iterations": 8})
+    try:
+        ctl, v_a, j_a = _goal(env, "0.2", "0.5", "--topic")
+        assert ctl == "policy" and v_a == 0
+        ctl, v0, j_before = _goal(env, "-0.3", "0.5", "--topic")
+        assert ctl == "policy"
+        end = time.monotonic() + 300          # the tuner works on A, then on B (8 iterations each)
+        while time.monotonic() < end and "adapt (-0.300, 0.500)" not in nodes[3].log():
+            assert all(n.alive() for n in nodes), "a node died"
+            time.sleep(0.5)
+        log = nodes[3].log()
+        assert "adapt (-0.300, 0.500)" in log and "accepted as version" in log.split("adapt (-0.300, 0.500)")[-1], log[-3000:]
+        time.sleep(1.0)                         # the PolicyParameters message reaches the policy node
+        ctl, v1, j_after = _goal(env, "-0.3", "0.5")
+        assert v1 > v0 and j_after < j_before, (v0, j_before, v1, j_after, nodes[3].log()[-2000:])
+        newest = sorted(p for p in bag_dir.glob("sim_*") if p.is_dir())[-1]
+        eps = bags.read_episodes(newest)
+        assert eps[-1].complete and eps[-1].policy_version == v1
     finally:
         for n in nodes:
             n.stop()
