@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Any, Optional
 
 import numpy as np
@@ -177,13 +178,25 @@ def make_executor(kind: str = "events"):
     raise ValueError(f"unknown executor {kind!r} (events, single, multi)")
 
 
-def run_node(node_factory, args: Optional[list] = None, executor: str = "events") -> None:
-    """init; spin (EventsExecutor via spin_once: its spin() is broken in the 7.1 wheel); clean shutdown."""
+EXECUTOR_ENV = "ADAPTIVE_REACH_EXECUTOR"
+EXECUTORS = ("events", "single", "multi")
+
+
+def run_node(node_factory, args: Optional[list] = None, executor: Optional[str] = None) -> None:
+    """init; spin (EventsExecutor via spin_once: its spin() is broken in the 7.1 wheel); clean shutdown.
+
+    The executor: `executor` if given, else the environment variable ADAPTIVE_REACH_EXECUTOR
+    (events | single | multi, for benchmarks/bench_ros_loop.py's comparison), else the node class's
+    `executor_kind` (measured per node: the controllers' is "single"), else events.
+    """
+    kind = executor or os.environ.get(EXECUTOR_ENV, "").strip() or None
+    if kind is not None and kind not in EXECUTORS:
+        raise ValueError(f"{EXECUTOR_ENV}={kind!r}: unknown executor (one of {', '.join(EXECUTORS)})")
     rclpy.init(args=args)
     node = None
     try:
         node = node_factory()
-        ex = make_executor(getattr(node, "executor_kind", executor))
+        ex = make_executor(kind or getattr(node, "executor_kind", "events"))
         ex.add_node(node)
         while rclpy.ok():
             ex.spin_once(timeout_sec=0.1)

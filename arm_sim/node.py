@@ -65,11 +65,12 @@ class ArmSimNode(Node):
         self.create_service(ResetArm, "arm/reset", self.reset_callback)
 
         self.latest = None            # realtime: (u, controller, version, fresh)
+        self.tick_timer = None
         if self.mode == "realtime":
             rate = float(self.get_parameter("control_rate").value)
             if not rate > 0:
                 raise ValueError("control_rate must be positive")
-            self.create_timer(1.0 / rate, self.tick_callback)
+            self.tick_timer = self.create_timer(1.0 / rate, self.tick_callback)
         idle = float(self.get_parameter("idle_rate").value)
         if idle > 0:
             self.create_timer(1.0 / idle, self.idle_callback)
@@ -93,6 +94,11 @@ class ArmSimNode(Node):
         if pre is not None:
             self.result_pub.publish(convert.result_msg(pre))
         self.latest = None
+        if self.tick_timer is not None and self.sim.running:
+            # The episode's clock starts now: the first tick comes one whole period after the step-0
+            # state, so step 0 gets the same time to be answered as every other step (else a tick
+            # falling just after the reset counts a missed deadline no controller could meet).
+            self.tick_timer.reset()
         response.success = True
         response.message = (f"episode {self.sim.episode_id} towards ({target[0]:.3f}, {target[1]:.3f})"
                             if self.sim.running else "reset, no episode")
@@ -140,9 +146,13 @@ class ArmSimNode(Node):
         stamp = self.get_clock().now().to_msg()
         msg = convert.arm_state_msg(stamp, self.sim, report)
         self.state_pub.publish(msg)
-        self.joint_pub.publish(convert.joint_state_msg(stamp, self.sim))
+        # JointState and markers are for viewers (RViz, Foxglove, a recorder); the episode bags record
+        # JointState themselves.  Built and sent only when someone listens: ~110 us of a ~450 us step.
+        if self.joint_pub.get_subscription_count():
+            self.joint_pub.publish(convert.joint_state_msg(stamp, self.sim))
         if self.marker_pub is not None and (report is None or self.sim.step % self.marker_every == 0
-                                            or report.finished is not None):
+                                            or report.finished is not None) \
+                and self.marker_pub.get_subscription_count():
             self.marker_pub.publish(self._markers(stamp))
         return msg
 

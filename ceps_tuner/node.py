@@ -40,6 +40,10 @@ from .tuning import METHODS
 class CEPSTunerNode(Node):
     """Thin ROS wrapper of ceps_tuner.online.OnlineAdapter."""
 
+    #: SingleThreadedExecutor: rclpy 7.1's EventsExecutor re-runs a task awaiting an unfinished future
+    #: in a tight loop (ros2/rclpy#1405), and the Reach action awaits the episode (bench_ros_loop.py)
+    executor_kind = "single"
+
     def __init__(self, **kwargs):
         super().__init__("ceps_tuner", **kwargs)
         d = self.declare_parameter

@@ -28,6 +28,10 @@ from .settings import NOPSSettings
 class NOPSPlannerNode(Node):
     """Thin ROS wrapper of nops_planner.NOPSPlanner."""
 
+    #: SingleThreadedExecutor: rclpy 7.1's EventsExecutor re-runs a task awaiting an unfinished future
+    #: in a tight loop (ros2/rclpy#1405), and the Reach action awaits the episode (bench_ros_loop.py)
+    executor_kind = "single"
+
     def __init__(self, **kwargs):
         super().__init__("nops_planner", **kwargs)
         self.declare_parameter("mode", "lockstep", ParameterDescriptor(
@@ -35,6 +39,9 @@ class NOPSPlannerNode(Node):
                         "deadline, else the last plan's next command"))
         self.declare_parameter("deadline", 0.008, ParameterDescriptor(
             description="realtime: seconds a re-plan may take before the fallback command is sent"))
+        self.declare_parameter("goal_topic", False, ParameterDescriptor(
+            description="also take targets from /goal (off: in the live system /goal is the policy's; "
+                        "the planner takes Reach goals on nops_planner/reach)"))
         convert.declare_dataclass_parameters(self, NOPSSettings, prefix="nops.")
         convert.declare_dataclass_parameters(self, ArmParams, prefix="plant.", read_only=True)
         self.params = convert.dataclass_from_parameters(self, ArmParams, prefix="plant.")
@@ -46,7 +53,8 @@ class NOPSPlannerNode(Node):
         self.deadline_planner = (DeadlinePlanner(self.planner, float(self.get_parameter("deadline").value))
                                  if self.mode == "realtime" else None)
         self.reach = ReachServer(self, self.params, "nops", start=self.start, command=self.command,
-                                 on_result=self.result_done, finalize=self.finalize)
+                                 on_result=self.result_done, finalize=self.finalize,
+                                 goal_topic=bool(self.get_parameter("goal_topic").value))
         self.get_logger().info(f"nops_planner ready ({self.mode})")
 
     def start(self, target: np.ndarray) -> None:

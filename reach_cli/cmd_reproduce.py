@@ -30,7 +30,7 @@ import numpy as np
 #: experiment 3 get the same number of episodes; grid: the map's grid size; goal_weight: the shaping
 #: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's.
 PROFILES = {
-    "quick": {"iterations": 200_000, "exp2_iterations": 60, "exp3_gceps_iterations": 2, "samples": 100,
+    "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp3_gceps_iterations": 2, "samples": 100,
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
@@ -40,7 +40,8 @@ PROFILES = {
               "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
-EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-exclusive", "lceps", "exclusive"), ("gceps", "gceps", "binary"))
+EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-share", "lceps", "share"),
+                ("lceps-exclusive", "lceps", "exclusive"), ("gceps", "gceps", "binary"))
 
 
 def add_arguments(p) -> None:
@@ -419,7 +420,8 @@ def _report(r: dict) -> str:
                      f"{'yes' if rr['chosen'] else ''} |")
     lines += ["", "## Experiment 2: adaptation to a new target (Table II)", "",
               "From the DAgger policy. LCEPS is the paper's (binary mask: every classifier that matched the "
-              "target's episode); LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
+              "target's episode); LCEPS-SHARE (ours) weights each classifier by its share of matches "
+              "against the L episodes; LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
               "episode and none of the L episodes, so every L episode stays exactly as it was. Search cost "
               f"J + {s['goal_weight']} x (closest approach to the goal set, m); every J reported is the task's.",
               "",
@@ -436,7 +438,7 @@ def _report(r: dict) -> str:
                      f"{100 * v['L_success_after']:.0f} % |")
     lines += ["", "Relative maps (tuned minus the DAgger policy; blue = better):", ""]
     lines += [f"![{m} {tg}](map_{m}_{tg}_minus_dagger.png)" for tg in ("A", "B")
-              for m in ("lceps", "lceps-exclusive", "gceps")]
+              for m in ("lceps", "lceps-share", "lceps-exclusive", "gceps")]
     lines += ["", "## Experiment 3: adaptation over the workspace (Table I, Fig. 7)", "",
               f"Equal budgets of {e3['episodes_per_run']} episodes: GCEPS {e3['gceps_iterations']} iterations "
               f"over the {e3['targets']} T targets, LCEPS {e3['lceps_iterations']} iterations of one target each.", "",

@@ -63,7 +63,7 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     chosen = [r for r in d["dagger_rounds"] if r["chosen"]]
     assert len(chosen) == 1 and chosen[0]["L"]["success"] >= d["dagger_rounds"][0]["L"]["success"]
     assert d["experiment1"]["dagger_L"]["success"] > 0.8
-    assert {"lceps_A", "lceps-exclusive_A", "gceps_A", "lceps_B", "lceps-exclusive_B", "gceps_B", "nops"} == set(d["experiment2"])
+    assert {"lceps_A", "lceps-share_A", "lceps-exclusive_A", "gceps_A", "lceps_B", "lceps-share_B", "lceps-exclusive_B", "gceps_B", "nops"} == set(d["experiment2"])
     runs = d["experiment3"]["runs"]
     assert {"gceps_from_dagger", "lceps_from_dagger", "lceps-active_from_dagger", "gceps_from_pi0",
             "lceps-active_from_pi0"} == set(runs)

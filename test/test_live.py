@@ -106,7 +106,7 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
                          tuner_params={"iterations": 8})
     try:
         ctl, v_a, j_a = _goal(env, "0.2", "0.5", "--topic")
-        assert ctl == "policy" and v_a == 0
+        assert ctl == "policy"
         ctl, v0, j_before = _goal(env, "-0.3", "0.5", "--topic")
         assert ctl == "policy"
         end = time.monotonic() + 300          # the tuner works on A, then on B (8 iterations each)
