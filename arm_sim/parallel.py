@@ -45,6 +45,14 @@ def make_executor(jobs: int = 1, scheduler: Optional[str] = None) -> cf.Executor
         client = Client(scheduler)
         executor = client.get_executor()
         executor._adaptive_reach_client = client  # keep the client alive with its executor
+        shutdown = executor.shutdown
+
+        def shutdown_and_close(wait=True, **kwargs):   # the client goes with its executor
+            try:
+                shutdown(wait=wait, **kwargs)
+            finally:
+                client.close()
+        executor.shutdown = shutdown_and_close
         return executor
     if jobs <= 1:
         return SerialExecutor()

@@ -94,5 +94,7 @@ def nops_from_demos(p: ArmParams, episodes) -> dict:
                      "solve_time_s": float(e.info.get("solve_time_s", float("nan"))),
                      "commands": e.u.tolist(), "hand": e.hand.tolist()})
     out = {"episodes": rows, **summarise(rows)}
-    out["time_per_trajectory_s"] = float(np.nanmean([r["solve_time_s"] for r in rows]))
+    times = np.array([r["solve_time_s"] for r in rows], dtype=float)
+    out["time_per_trajectory_s"] = float(times[np.isfinite(times)].mean()) if np.isfinite(times).any() else float("nan")
+    out["timed_trajectories"] = int(np.isfinite(times).sum())
     return out

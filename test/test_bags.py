@@ -166,3 +166,24 @@ def test_foreign_and_corrupt_files_refused(tmp_path, episodes):
     c = bags.read_bag_file(good / "good.mcap")
     assert c.truncated and c.error
     json.dumps(c.topic_counts)
+
+
+def test_bag_schemas_are_self_contained_ros2msg_with_cdr_channels_as_foxglove_reads_them():
+    """Foxglove decodes ROS 2 MCAP from the file alone: ros2msg schemas that carry the definition of
+    every nested type ("MSG: pkg/Type" sections) and cdr message encoding on every channel."""
+    import re
+    from mcap.reader import make_reader
+    path = sorted((ROOT / "bags" / "demos_L").glob("*/*.mcap"))[0]
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert all(ch.message_encoding == "cdr" for ch in summary.channels.values())
+    primitives = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
+                  "int32", "uint32", "int64", "uint64", "string", "wstring"}
+    for schema in summary.schemas.values():
+        assert schema.encoding == "ros2msg", schema.name
+        text = schema.data.decode()
+        defined = set(re.findall(r"^MSG: (\S+)$", text, flags=re.M))
+        used = {m.split("[")[0] for m in re.findall(r"^(\S+)\s+\w+", text, flags=re.M)
+                if not m.startswith(("MSG:", "="))}
+        nested = {u for u in used if u.split("[")[0] not in primitives}
+        assert nested <= defined, (schema.name, nested - defined)

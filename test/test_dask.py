@@ -16,8 +16,17 @@ TARGETS = np.array([[0.22, 0.50], [0.25, 0.48], [0.28, 0.52]])   # short movemen
 LOOPBACK = ("127.0.0.1", "::1")
 
 
+def no_client_left_open() -> bool:
+    """make_executor's executor closes its dask Client on shutdown(): none may be left."""
+    try:
+        distributed.default_client()
+    except ValueError:
+        return True
+    return False
+
+
 def close_clients_left_open():
-    """make_executor's dask Client is never closed by executor.shutdown(); close it here."""
+    """Safety net for the fixture's teardown."""
     for _ in range(10):
         try:
             client = distributed.default_client()
@@ -64,7 +73,7 @@ def test_demos_through_the_scheduler_equal_the_pool_and_serial_bit_for_bit(clust
     summaries = {"pool": generate_demos(P, TARGETS, tmp_path / "pool", jobs=2, show=False),
                  "dask": generate_demos(P, TARGETS, tmp_path / "dask", scheduler=cluster.scheduler_address,
                                         show=False)}
-    close_clients_left_open()
+    assert no_client_left_open()
     prefix = cluster.scheduler.task_prefixes.get("run_item")
     assert prefix is not None and prefix.all_durations.get("compute", 0.0) > 0.0, \
         "the demos must have been planned by the cluster's workers"
@@ -87,7 +96,7 @@ def test_demos_through_the_scheduler_equal_the_pool_and_serial_bit_for_bit(clust
 def test_batched_nops_evaluation_through_the_scheduler_equals_the_serial_demos(cluster, serial):
     from reach_cli.evaluation import evaluate_nops
     out = evaluate_nops(P, TARGETS, scheduler=cluster.scheduler_address, show=False)
-    close_clients_left_open()
+    assert no_client_left_open()
     demos = {tuple(e.target): e for e in bags.read_episodes(serial)}
     assert out["n"] == 3 and len(demos) == 3
     for row in out["episodes"]:
