@@ -42,21 +42,22 @@ def main():
     base = time.perf_counter() - t0
     cem = CEMSettings(n_samples=n, sigma2_init=0.001)
 
-    def per_iteration(method, tg, **kw):
+    def per_iteration(method, tg, iterations=k, **kw):
         tune(pol, method, tg, np.random.default_rng(0), iterations=1, cem=cem, **kw)   # warm-up
         t0 = time.perf_counter()
-        _, sr = tune(pol, method, tg, np.random.default_rng(0), iterations=k, cem=cem, **kw)
-        return (time.perf_counter() - t0) / k, sr.total_episodes / k
+        _, sr = tune(pol, method, tg, np.random.default_rng(0), iterations=iterations, cem=cem, **kw)
+        return (time.perf_counter() - t0) / iterations, sr.total_episodes / iterations
 
     g, g_eps = per_iteration("gceps", T)
     lb, lb_eps = per_iteration("lceps", sets["B"][None])
     ls, ls_eps = per_iteration("lceps", sets["B"][None], weighting="share", reference_targets=L)
-    lt, lt_eps = per_iteration("lceps", T)
+    # a sweep's first 30 targets (on some the mean policy's episode matches nothing: 1 episode each)
+    lt, lt_eps = per_iteration("lceps", T, iterations=30)
     rows = [("baseline: 9,494 episodes, one shared theta", base, len(targets), 1.0),
             ("GCEPS iteration over T (N + 1 thetas x 94)", g, g_eps, g / base),
             ("LCEPS iteration on B, binary", lb, lb_eps, lb / base),
             ("LCEPS iteration on B, share (+ 50 L episodes)", ls, ls_eps, ls / base),
-            ("LCEPS iteration sweeping T, binary", lt, lt_eps, lt / base)]
+            ("LCEPS iteration sweeping T, binary (30 iterations)", lt, lt_eps, lt / base)]
     print(_common.table([(name, f"{t:.3f}", f"{eps:.0f}", f"{eps / t:.0f}", f"{r:.2f}")
                          for name, t, eps, r in rows],
                         ["per iteration", "s", "episodes", "episodes/s", "x baseline"]))

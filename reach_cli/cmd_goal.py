@@ -39,8 +39,10 @@ def run(args) -> int:
     client = RosClient("adaptive_reach_goal")
     try:
         if args.topic:
-            if not client.wait(lambda: client.goal_pub.get_subscription_count() > 0, 20.0):
-                raise RuntimeError("nobody listens on /goal (is bringup running?)")
+            # The policy node drives /goal (others, e.g. the tuner, listen too): wait until it is up.
+            if not client.wait(lambda: client._call(client.reach_policy.server_is_ready), 20.0) or \
+                    not client.wait(lambda: client.goal_pub.get_subscription_count() > 0, 20.0):
+                raise RuntimeError("the policy node is not up (is bringup running?)")
             n = len(client.results)
             client.publish_goal(target)
             if not client.wait(lambda: any(r.controller == "policy" and

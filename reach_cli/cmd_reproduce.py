@@ -30,7 +30,8 @@ import numpy as np
 #: experiment 3 get the same number of episodes; grid: the map's grid size; goal_weight: the shaping
 #: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's.
 PROFILES = {
-    "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp3_gceps_iterations": 2, "samples": 100,
+    "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share",),
+              "exp3_gceps_iterations": 2, "samples": 100,
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
@@ -85,6 +86,7 @@ class _Trainer:
 def run(args) -> int:
     from arm_sim import ArmParams, bags, make_target_sets
     from reach_cli.common import write_json
+    from nops_planner.demos import planning_times
     from reach_cli.evaluation import nops_from_demos
 
     prof = dict(PROFILES[args.profile])
@@ -104,12 +106,12 @@ def run(args) -> int:
 
     _stage(1, n, "NOPS on L and T from the shipped demonstrations (bags/demos_L, bags/demos_T)")
     demos = bags.read_episodes(root / "bags" / "demos_L", complete_only=True)
-    nops = {"L": nops_from_demos(p, demos)}
+    nops = {"L": nops_from_demos(p, demos, timings=planning_times(root / "bags" / "demos_L"))}
     t_dir = root / "bags" / "demos_T"
     t_demos = bags.read_episodes(t_dir, complete_only=True) if t_dir.exists() else []
     if t_demos:
         idx, eps = _in_order(t_demos, T)
-        nops["T"] = nops_from_demos(p, eps)
+        nops["T"] = nops_from_demos(p, eps, timings=planning_times(t_dir))
         nops["T"]["indices"], nops["T"]["complete"] = idx, len(idx) == len(T)
     if len(t_demos) < len(T):
         print(f"  bags/demos_T holds {len(t_demos)} of {len(T)} episodes: NOPS on T is reported on those "
@@ -170,9 +172,9 @@ def _in_order(episodes, targets):
     return [i for i, _ in pairs], [e for _, e in pairs]
 
 
-def _vs_nops(J_policy, nops_T):
-    """Mean policy J over mean NOPS J on the targets NOPS has (J_policy over the whole set)."""
-    return float(np.mean(np.asarray(J_policy)[nops_T["indices"]]) / nops_T["J_mean"])
+def _gap_to_nops(J_policy, nops_T):
+    """Mean policy J minus mean NOPS J on the targets NOPS has (J_policy over the whole set); > 0 = worse."""
+    return float(np.mean(np.asarray(J_policy)[nops_T["indices"]]) - nops_T["J_mean"])
 
 
 def _gap_closed(j_before, j_after, j_ref):
@@ -194,7 +196,7 @@ def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
                "L": _strip(evL), "T": _strip(evT),
                "L_J_vs_nops": evL["J_mean"] / nops["L"]["J_mean"]}
         if "T" in nops:
-            out["T_J_vs_nops"] = _vs_nops([e["J"] for e in evT["episodes"]], nops["T"])
+            out["T_J_gap_to_nops"] = _gap_to_nops([e["J"] for e in evT["episodes"]], nops["T"])
         print(f"  round {r}: L {100 * evL['success']:.0f} % J {evL['J_mean']:+.5f} | "
               f"T {100 * evT['success']:.0f} % J {evT['J_mean']:+.5f}", flush=True)
         return out
@@ -234,6 +236,7 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
             for name in ("pi0", "dagger"):
                 J = np.array([e["J"] for e in episodes[(name, tname)]])[idx]
                 exp1[f"{name}_{tname}"]["J_vs_nops"] = float(J.mean() / ref.mean())
+                exp1[f"{name}_{tname}"]["J_gap_to_nops"] = float(J.mean() - ref.mean())
                 exp1[f"{name}_{tname}"]["worst_targets"] = [
                     {"target": episodes[(name, tname)][idx[i]]["target"], "J": float(J[i]), "nops_J": float(ref[i])}
                     for i in np.argsort(ref - J)[:5]]
@@ -281,6 +284,8 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
         exp2["nops"][tname] = {"J": float(ref.J), "reached": bool(ref.reached), "duration": float(ref.duration)}
         before = evaluate_theta(pid, theta0, target)
         for label, method, weighting in EXP2_METHODS:
+            if label in prof.get("exp2_skip", ()):
+                continue
             t0 = time.perf_counter()
             theta, sr = tune(pid, method, target, np.random.default_rng(seed),
                              iterations=prof["exp2_iterations"], cem=_cem(prof), weighting=weighting,
@@ -390,8 +395,8 @@ def _report(r: dict) -> str:
     lines = [f"# adaptive_reach reproduction ({r['profile']} profile, seed {r['seed']})", "",
              f"Total run time {t['total_s']:.0f} s. Settings: {s}.", "",
              "## Experiment 1: generalisation (NOPS vs the learned policies)", "",
-             "| controller | set | J (mean ± std) | success | mean duration | J / NOPS J |",
-             "|---|---|---|---|---|---|"]
+             "| controller | set | J (mean ± std) | success | mean duration | J / NOPS J | J − NOPS J |",
+             "|---|---|---|---|---|---|---|"]
     nt = r["nops"].get("T", {})
     nops_t_label = "NOPS" if nt.get("complete") else f"NOPS (on {nt.get('n', 0)} of 94 targets)"
     for key, label in (("nops_L", "NOPS"), ("pi0_L", "pi_theta0 (plain cloning, the paper)"),
@@ -399,11 +404,13 @@ def _report(r: dict) -> str:
                        ("dagger_T", "DAgger policy")):
         if key in e1:
             ratio = e1[key].get("J_vs_nops", 1.0 if key.startswith("nops") else float("nan"))
-            lines.append(f"| {label} | {key[-1]} | {_fmt(e1[key])} | {ratio:.2f} |")
+            gap = e1[key].get("J_gap_to_nops", 0.0 if key.startswith("nops") else float("nan"))
+            lines.append(f"| {label} | {key[-1]} | {_fmt(e1[key])} | {ratio:.2f} | {gap:+.5f} |")
     if "nops_T" not in e1:
         lines.append("| NOPS | T | not in this run: bags/demos_T not shipped |")
-    lines += ["", "J / NOPS J: the policy's mean J over the NOPS mean J (1 = as good as the planner; J is "
-              "negative when targets are reached, so lower ratios are worse), on the targets NOPS was run on.", "",
+    lines += ["", "J / NOPS J: the policy's mean J over the NOPS mean J (1 = as good as the planner; meaningful "
+              "while both are negative, i.e. most targets reached); J − NOPS J: the gap (> 0 = worse). On the "
+              "targets NOPS was run on.", "",
               "![pi0 map](map_pi0.png) ![DAgger map](map_dagger.png)", ""]
     if nt.get("complete"):
         lines += ["![NOPS map](map_nops.png)", ""]
@@ -411,10 +418,10 @@ def _report(r: dict) -> str:
               "## Closing the imitation gap: DAgger round by round", "",
               "Round r: XCSF trained on the demonstrations plus the relabelled states of rounds 1..r "
               "(bags/dagger_L); round 0 is plain cloning.", "",
-              "| round | relabelled states | L success | L J / NOPS | T success | T J / NOPS | chosen |",
+              "| round | relabelled states | L success | L J / NOPS | T success | T J − NOPS J | chosen |",
               "|---|---|---|---|---|---|---|"]
     for rr in r["dagger_rounds"]:
-        tj = f"{rr['T_J_vs_nops']:.2f}" if "T_J_vs_nops" in rr else "-"
+        tj = f"{rr['T_J_gap_to_nops']:+.5f}" if "T_J_gap_to_nops" in rr else "-"
         lines.append(f"| {rr['round']} | {rr['relabelled_states']} | {100 * rr['L']['success']:.0f} % | "
                      f"{rr['L_J_vs_nops']:.2f} | {100 * rr['T']['success']:.0f} % | {tj} | "
                      f"{'yes' if rr['chosen'] else ''} |")
@@ -438,7 +445,7 @@ def _report(r: dict) -> str:
                      f"{100 * v['L_success_after']:.0f} % |")
     lines += ["", "Relative maps (tuned minus the DAgger policy; blue = better):", ""]
     lines += [f"![{m} {tg}](map_{m}_{tg}_minus_dagger.png)" for tg in ("A", "B")
-              for m in ("lceps", "lceps-share", "lceps-exclusive", "gceps")]
+              for m, _, _ in EXP2_METHODS if f"{m}_{tg}" in e2]
     lines += ["", "## Experiment 3: adaptation over the workspace (Table I, Fig. 7)", "",
               f"Equal budgets of {e3['episodes_per_run']} episodes: GCEPS {e3['gceps_iterations']} iterations "
               f"over the {e3['targets']} T targets, LCEPS {e3['lceps_iterations']} iterations of one target each.", "",
@@ -454,7 +461,7 @@ def _report(r: dict) -> str:
         lines.append(f"| NOPS (reference) | - | {e1['nops_T']['J_mean']:+.5f} | "
                      f"{100 * e1['nops_T']['success']:.0f} % | {e1['nops_L']['J_mean']:+.5f} | "
                      f"{100 * e1['nops_L']['success']:.0f} % | {t.get('nops_per_trajectory_T_s', 0) * 94:.0f} s "
-                     "planning |")
+                     "of planning (94 trajectories) |")
     lines += ["", "![cost vs time](cost_vs_time.png)", "",
               "## Timing", "", "| what | figure |", "|---|---|",
               f"| NOPS per closed-loop trajectory (L) | {t['nops_per_trajectory_s']:.2f} s |"]

@@ -83,15 +83,20 @@ def evaluate_nops(p: ArmParams, targets: np.ndarray, jobs: int = 1, scheduler: O
     return out
 
 
-def nops_from_demos(p: ArmParams, episodes) -> dict:
-    """NOPS results on the demos' targets read from their bags (no re-planning)."""
+def nops_from_demos(p: ArmParams, episodes, timings: Optional[dict] = None) -> dict:
+    """NOPS results on the demos' targets read from their bags (no re-planning).
+
+    timings: {episode id: planning seconds} (nops_planner.demos.planning_times of the bag folder),
+    used where an episode's info does not carry its solve time."""
     rows = []
+    timings = timings or {}
     for e in episodes:
         r = e.result
+        solve = e.info.get("solve_time_s", timings.get(int(e.episode_id), float("nan")))
         rows.append({"target": e.target.tolist(), "J": float(r.cost), "reached": bool(r.reached),
                      "duration": float(r.duration), "effort": float(r.effort), "steps": int(r.steps),
                      "final_distance": float(r.final_distance),
-                     "solve_time_s": float(e.info.get("solve_time_s", float("nan"))),
+                     "solve_time_s": float(solve),
                      "commands": e.u.tolist(), "hand": e.hand.tolist()})
     out = {"episodes": rows, **summarise(rows)}
     times = np.array([r["solve_time_s"] for r in rows], dtype=float)
