@@ -64,6 +64,7 @@ class ReachServer:
         self._finalize = finalize
         self.active: Optional[_Active] = None
         self.last_state_episode = 0
+        self.last_result_episode = -1
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
         node.create_subscription(ArmState, "arm/state", self.state_callback, convert.STATE_QOS)
@@ -118,8 +119,9 @@ class ReachServer:
 
     # ---- episodes ----
     def arm_idle(self) -> bool:
-        """True when no episode runs on the simulator (as far as its last published state says)."""
-        return self.active is None and self.last_state_episode == 0
+        """True when no episode runs on the simulator: its last state is an idle one (episode 0) or
+        belongs to an episode whose result has been published."""
+        return self.active is None and self.last_state_episode in (0, self.last_result_episode)
 
     async def run_episode(self, target: np.ndarray, command: Callable[[dict], np.ndarray], controller: str,
                           start: Optional[Callable] = None):
@@ -198,6 +200,7 @@ class ReachServer:
             act.goal_handle.publish_feedback(fb)
 
     def result_callback(self, msg: EpisodeResult):
+        self.last_result_episode = int(msg.episode_id)
         act = self.active
         if msg.controller == self.controller and self._on_result is not None:
             self._on_result(msg)

@@ -210,6 +210,8 @@ class CEPSTunerNode(Node):
         if target is None:
             return
         self.queue.put(target)
+        self.get_logger().info(f"/goal ({target[0]:.3f}, {target[1]:.3f}) queued for adaptation "
+                               f"({self.queue.qsize()} waiting)")
 
     def online_callback(self):
         if self.busy or self.queue.empty() or not self.driver.arm_idle():

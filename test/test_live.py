@@ -95,29 +95,37 @@ def _goal(env, *argv, timeout=120):
 
 
 def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
-    """The live system end to end: goals to A and B on /goal; the tuner adapts to B online, the
-    policy node reports the new version, and the next episode to B costs less."""
+    """The live system end to end: goals to A and B; B published on /goal is adapted to online by
+    the tuner, the policy node takes the new version, and the next episode to B costs less."""
     from reach_cli.cmd_bringup import start_system
     from reach_cli.processes import loopback_env
     env = loopback_env(domain=100 + os.getpid() % 50)
     bag_dir = tmp_path / "bags" / "live"
-    versions = tmp_path / "policies" / "versions"
     nodes = start_system("lockstep", str(ROOT / "policies" / "pi_dagger.npz"), str(bag_dir), env=env,
                          tuner_params={"iterations": 8})
-    try:
-        ctl, v_a, j_a = _goal(env, "0.2", "0.5", "--topic")
-        assert ctl == "policy"
-        ctl, v0, j_before = _goal(env, "-0.3", "0.5", "--topic")
-        assert ctl == "policy"
-        end = time.monotonic() + 300          # the tuner works on A, then on B (8 iterations each)
-        while time.monotonic() < end and "adapt (-0.300, 0.500)" not in nodes[3].log():
+
+    def wait_for_log(node, mark, timeout=240):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and mark not in node.log():
             assert all(n.alive() for n in nodes), "a node died"
-            time.sleep(0.5)
-        log = nodes[3].log()
-        assert "adapt (-0.300, 0.500)" in log and "accepted as version" in log.split("adapt (-0.300, 0.500)")[-1], log[-3000:]
-        time.sleep(1.0)                         # the PolicyParameters message reaches the policy node
+            time.sleep(0.2)
+        return mark in node.log()
+
+    try:
+        assert wait_for_log(nodes[3], "ceps_tuner ready", 60)
+        ctl, _, _ = _goal(env, "0.2", "0.5")                 # Reach actions: results are certain
+        assert ctl == "policy"
+        ctl, v0, j_before = _goal(env, "-0.3", "0.5")
+        assert ctl == "policy"
+        # B on /goal, as RViz's Publish Point sends it: the policy drives an episode, the tuner queues B.
+        subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "-0.3", "0.5", "--topic", "--timeout",
+                        "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
+        assert wait_for_log(nodes[3], "adapt (-0.300, 0.500)"), nodes[3].log()[-2000:]
+        log = nodes[3].log().split("adapt (-0.300, 0.500)")[-1]
+        assert "accepted as version" in log, log
+        assert wait_for_log(nodes[2], "staged", 20)         # the policy node took the PolicyParameters
         ctl, v1, j_after = _goal(env, "-0.3", "0.5")
-        assert v1 > v0 and j_after < j_before, (v0, j_before, v1, j_after, nodes[3].log()[-2000:])
+        assert v1 > v0 and j_after < j_before, (v0, j_before, v1, j_after)
         newest = sorted(p for p in bag_dir.glob("sim_*") if p.is_dir())[-1]
         eps = bags.read_episodes(newest)
         assert eps[-1].complete and eps[-1].policy_version == v1
