@@ -118,8 +118,11 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
         ctl, v0, j_before = _goal(env, "-0.3", "0.5")
         assert ctl == "policy"
         # B on /goal, as RViz's Publish Point sends it: the policy drives an episode, the tuner queues B.
-        subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "-0.3", "0.5", "--topic", "--timeout",
-                        "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
+        for _ in range(3):   # DDS discovery of a fresh publisher may miss a subscriber: publish again
+            subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "-0.3", "0.5", "--topic", "--timeout",
+                            "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
+            if wait_for_log(nodes[3], "queued for adaptation", 15):
+                break
         assert wait_for_log(nodes[3], "adapt (-0.300, 0.500)"), nodes[3].log()[-2000:]
         log = nodes[3].log().split("adapt (-0.300, 0.500)")[-1]
         assert "accepted as version" in log, log
