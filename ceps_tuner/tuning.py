@@ -30,6 +30,20 @@ METHODS = ("lceps", "gceps", "lceps-active")
 WEIGHTINGS = ("binary", "share", "exclusive")
 
 
+def batched_rollouts(policy, params: ArmParams, thetas: np.ndarray, targets: np.ndarray,
+                     max_batch: int = 20000):
+    """Every (theta, target) episode, theta-major, in rollouts of at most ~max_batch episodes.
+
+    Yields (a, b, RolloutResult) for thetas[a:b], each on every target: result row i * M + j is
+    thetas[a + i] on targets[j]."""
+    s, m = thetas.shape[0], targets.shape[0]
+    per = max(1, max_batch // m)       # parameter vectors per rollout
+    for a in range(0, s, per):
+        b = min(s, a + per)
+        sample = np.repeat(np.arange(b - a), m)
+        yield a, b, rollout(params, policy.with_samples(thetas[a:b], sample), np.tile(targets, (b - a, 1)))
+
+
 class PolicyEvaluator:
     """Scores parameter vectors of an XCSFPolicy with batched in-process rollouts on the plant model."""
 
@@ -60,26 +74,21 @@ class PolicyEvaluator:
     def evaluate(self, thetas: np.ndarray, targets: np.ndarray) -> np.ndarray:
         thetas = np.asarray(thetas, dtype=float)
         targets = np.asarray(targets, dtype=float).reshape(-1, 2)
-        s, m = thetas.shape[0], targets.shape[0]
+        m = targets.shape[0]
         guard = self.guard_targets
         run = targets if guard is None else np.vstack([targets, guard])
-        mr = run.shape[0]
-        out = np.empty((s, m))
-        per = max(1, self.max_batch // mr)       # samples per rollout batch
-        for a in range(0, s, per):
-            b = min(s, a + per)
+        out = np.empty((thetas.shape[0], m))
+        for a, b, res in batched_rollouts(self.policy, self.params, thetas, run, self.max_batch):
             n = b - a
-            sample = np.repeat(np.arange(n), mr)
-            res = rollout(self.params, self.policy.with_samples(thetas[a:b], sample), np.tile(run, (n, 1)))
             # Search cost: J, plus (optionally) goal_weight times the episode's closest approach to the
             # goal set (m; 0 when it reaches), which gives the sparse reward a gradient when no sample
             # reaches: passing nearer and slower scores better. Reported costs stay the task's J.
-            cost = (res.J + self.goal_weight * res.goal_gap).reshape(n, mr)
+            cost = (res.J + self.goal_weight * res.goal_gap).reshape(n, -1)
             out[a:b] = cost[:, :m]
             if guard is not None:
-                harm = np.maximum(res.J.reshape(n, mr)[:, m:] - self.guard_ref, 0.0).mean(axis=1)
+                harm = np.maximum(res.J.reshape(n, -1)[:, m:] - self.guard_ref, 0.0).mean(axis=1)
                 out[a:b] += self.guard_weight * harm[:, None]
-            self.episodes += n * mr
+            self.episodes += res.J.size
         return out
 
     def episode(self, theta: np.ndarray, target: np.ndarray):
@@ -178,10 +187,6 @@ def evaluate_thetas(policy, thetas: np.ndarray, targets: np.ndarray) -> dict:
     targets = np.asarray(targets, dtype=float).reshape(-1, 2)
     s, m = thetas.shape[0], targets.shape[0]
     J, reached = np.empty((s, m)), np.empty((s, m), dtype=bool)
-    per = max(1, 20000 // m)
-    for a in range(0, s, per):
-        b = min(s, a + per)
-        res = rollout(policy.params, policy.with_samples(thetas[a:b], np.repeat(np.arange(b - a), m)),
-                      np.tile(targets, (b - a, 1)))
+    for a, b, res in batched_rollouts(policy, policy.params, thetas, targets):
         J[a:b], reached[a:b] = res.J.reshape(b - a, m), res.reached.reshape(b - a, m)
     return {"J": J, "reached": reached}
