@@ -226,7 +226,7 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
     episodes = {}
     for name, pol in (("pi0", pi0), ("dagger", pid)):
         for tname, tg in (("L", L), ("T", T)):
-            ev = evaluate_policy(pol, tg)
+            ev = evaluate_policy(pol, tg, record=tname == "L")   # paths and speeds are drawn for L only
             exp1[f"{name}_{tname}"] = _strip(ev)
             episodes[(name, tname)] = ev["episodes"]
     for tname in ("L", "T"):
