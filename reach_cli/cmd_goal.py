@@ -8,6 +8,7 @@ the episode and the tuner, in online mode, queues the target) and waits for the 
 from __future__ import annotations
 
 import math
+import sys
 
 
 def add_arguments(p) -> None:
@@ -39,12 +40,16 @@ def run(args) -> int:
     client = RosClient("adaptive_reach_goal")
     try:
         if args.topic:
-            # The policy node drives /goal (others, e.g. the tuner, listen too): wait until it is up.
-            if not client.wait(lambda: client._call(client.reach_policy.server_is_ready), 20.0) or \
-                    not client.wait(lambda: client.goal_pub.get_subscription_count() > 0, 20.0):
+            # The policy node drives /goal (others, e.g. the tuner, listen too): wait until it is up,
+            # every /goal subscriber has matched and the simulator's results reach this node.
+            if not client.wait(lambda: client._call(client.reach_policy.server_is_ready), 20.0):
                 raise RuntimeError("the policy node is not up (is bringup running?)")
+            client.wait(lambda: client._call(client.node.count_publishers, "/arm/episode_result") > 0, 10.0)
             n = len(client.results)
-            client.publish_goal(target)
+            matched, known, acked = client.publish_goal_to_all(target)
+            if matched < known or not acked:
+                print(f"warning: /goal matched {matched} of {known} subscribers"
+                      f"{'' if acked else ', not all acknowledged'}", file=sys.stderr)
             if not client.wait(lambda: any(r.controller == "policy" and
                                            math.isclose(r.target.x, target[0], abs_tol=1e-9)
                                            for r in client.results[n:]), args.timeout):

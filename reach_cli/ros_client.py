@@ -176,8 +176,45 @@ class RosClient:
         return self._send_goal(self.adapt_cli, goal, feedback, timeout, "Adapt")
 
     def publish_goal(self, target, frame: str = "world"):
+        """Publish one PointStamped on /goal now (no waiting: see publish_goal_to_all)."""
         msg = self.types["PointStamped"]()
         msg.header.stamp = self.node.get_clock().now().to_msg()
         msg.header.frame_id = frame
         msg.point = self.convert.point(target)
         self.goal_pub.publish(msg)
+
+    def goal_subscribers_matched(self, settle: float = 0.5, timeout: float = 20.0) -> tuple[int, int]:
+        """Wait until this node's /goal publisher has matched every /goal subscriber the graph knows,
+        and the two counts have held for `settle` seconds; returns (matched, known).
+
+        A fresh publisher is discovered by each subscriber separately: publishing as soon as the first
+        one matched (the policy node) loses the message for the others (the tuner), since a volatile
+        reader that matches a writer later never gets what was sent before.  The settle time covers
+        the other half of the discovery (the reader matching the writer), which the writer cannot see.
+        """
+        topic = self.goal_pub.topic_name
+        end = time.monotonic() + timeout
+        stable_since, last = None, None
+        while time.monotonic() < end:
+            counts = (self.goal_pub.get_subscription_count(), self._call(self.node.count_subscribers, topic))
+            ok = counts[0] >= 1 and counts[0] >= counts[1]
+            if counts != last or not ok:
+                stable_since, last = (time.monotonic() if ok else None), counts
+            elif stable_since is not None and time.monotonic() - stable_since >= settle:
+                return counts
+            time.sleep(0.01)
+        return last or (0, 0)
+
+    def publish_goal_to_all(self, target, frame: str = "world", settle: float = 0.5,
+                            timeout: float = 20.0) -> tuple[int, int, bool]:
+        """Publish a /goal once every known subscriber has matched, then wait for their acks.
+
+        Returns (matched, known, acked).  Raises RuntimeError if no subscriber matched within timeout.
+        """
+        from rclpy.duration import Duration
+        matched, known = self.goal_subscribers_matched(settle, timeout)
+        if matched < 1:
+            raise RuntimeError("nobody subscribes to /goal (is bringup running?)")
+        self.publish_goal(target, frame)
+        acked = bool(self.goal_pub.wait_for_all_acked(Duration(seconds=5.0)))
+        return matched, known, acked

@@ -94,8 +94,6 @@ def _goal(env, *argv, timeout=120):
     return m.group(1), int(m.group(2)), float(m.group(3))
 
 
-@pytest.mark.xfail(strict=False, reason="flaky (about half the runs under load): the tuner node sometimes "
-                   "never receives /goal although the policy node does; under investigation (issue 6)")
 def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
     """The live system end to end: goals to A and B; B published on /goal is adapted to online by
     the tuner, the policy node takes the new version, and the next episode to B costs less."""
@@ -120,11 +118,12 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
         ctl, v0, j_before = _goal(env, "-0.3", "0.5")
         assert ctl == "policy"
         # B on /goal, as RViz's Publish Point sends it: the policy drives an episode, the tuner queues B.
-        for _ in range(3):   # DDS discovery of a fresh publisher may miss a subscriber: publish again
-            subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "-0.3", "0.5", "--topic", "--timeout",
-                            "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
-            if wait_for_log(nodes[3], "queued for adaptation", 15):
-                break
+        # One publication must reach both: `goal --topic` waits until every /goal subscriber has matched.
+        sent = subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "-0.3", "0.5", "--topic",
+                               "--timeout", "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
+        assert sent.returncode == 0, sent.stderr + sent.stdout
+        assert "warning" not in sent.stderr, sent.stderr
+        assert wait_for_log(nodes[3], "queued for adaptation", 15), nodes[3].log()[-2000:]
         assert wait_for_log(nodes[3], "adapt (-0.300, 0.500)"), nodes[3].log()[-2000:]
         log = nodes[3].log().split("adapt (-0.300, 0.500)")[-1]
         assert "accepted as version" in log, log
