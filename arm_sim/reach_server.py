@@ -28,6 +28,11 @@ from . import convert
 from .simulator import validate_target
 
 
+#: Reach feedback at most this often (s): a feedback message per control step would double the
+#: traffic of a 1 kHz lockstep loop for a client that draws a progress bar
+FEEDBACK_PERIOD = 0.02
+
+
 @dataclass
 class _Active:
     episode_id: int
@@ -39,6 +44,8 @@ class _Active:
     started: float = 0.0
     last_step: int = -1
     cancelled: bool = False
+    start: Optional[Callable] = None
+    last_feedback: float = -math.inf
 
 
 class ReachServer:
@@ -63,6 +70,7 @@ class ReachServer:
         self._on_result = on_result
         self._finalize = finalize
         self.active: Optional[_Active] = None
+        self._goal_outcomes: dict = {}
         self.last_state_episode = 0
         self.last_result_episode = -1
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
@@ -88,8 +96,16 @@ class ReachServer:
             return GoalResponse.REJECT
         return GoalResponse.ACCEPT
 
+    # The episode runs on callbacks, with no coroutine awaiting across it: rclpy 7.1's EventsExecutor
+    # re-runs a task that awaits an unfinished future in a tight loop (ros2/rclpy#1405), so the
+    # controllers could only use the slower SingleThreadedExecutor while the Reach action awaited its
+    # episode.  Now the accepted goal starts the episode, and only its end calls goal_handle.execute():
+    # the execute callback then returns the finished result at once.
     def accepted_callback(self, goal_handle):
-        goal_handle.execute()
+        target = convert.point_xy(goal_handle.request.target)
+        done = self.start_episode(target, goal_handle=goal_handle)
+        self._goal_outcomes[bytes(goal_handle.goal_id.uuid)] = done
+        done.add_done_callback(lambda _f: goal_handle.execute())
 
     def goal_callback(self, msg: PointStamped):
         target, reason = self.check_target((msg.point.x, msg.point.y))
@@ -97,11 +113,12 @@ class ReachServer:
             self.node.get_logger().warning(f"/goal ({msg.point.x:.3f}, {msg.point.y:.3f}) refused: {reason}")
             return
         self.node.get_logger().info(f"/goal ({target[0]:.3f}, {target[1]:.3f}) -> new episode")
-        self.node.executor.create_task(self._run_episode(target, None))
+        self.start_episode(target)
 
-    async def execute_callback(self, goal_handle):
-        target = convert.point_xy(goal_handle.request.target)
-        result_msg, message = await self._run_episode(target, goal_handle)
+    def execute_callback(self, goal_handle):
+        """Called once the episode is over (accepted_callback): build the action's result."""
+        done = self._goal_outcomes.pop(bytes(goal_handle.goal_id.uuid), None)
+        result_msg, message = done.result() if done is not None and done.done() else (None, "no episode")
         res = Reach.Result()
         res.message = message
         if result_msg is not None:
@@ -111,6 +128,8 @@ class ReachServer:
         res.success = bool(result_msg is not None and result_msg.reached)
         if goal_handle.is_cancel_requested and result_msg is not None and result_msg.outcome == "cancelled":
             goal_handle.canceled()
+        elif goal_handle.is_cancel_requested:
+            goal_handle.canceled() if result_msg is None else goal_handle.abort()
         elif result_msg is not None and result_msg.outcome in ("reached", "timeout"):
             goal_handle.succeed()
         else:
@@ -123,47 +142,74 @@ class ReachServer:
         belongs to an episode whose result has been published."""
         return self.active is None and self.last_state_episode in (0, self.last_result_episode)
 
-    async def run_episode(self, target: np.ndarray, command: Callable[[dict], np.ndarray], controller: str,
-                          start: Optional[Callable] = None):
-        """One episode with another command function (e.g. the tuner's check of a candidate)."""
-        return await self._run_episode(target, None, command=command, controller=controller, start=start)
+    def run_episode(self, target: np.ndarray, command: Callable[[dict], np.ndarray], controller: str,
+                    start: Optional[Callable] = None) -> Future:
+        """One episode with another command function (e.g. the tuner's check of a candidate).
 
-    async def _run_episode(self, target: np.ndarray, goal_handle, command=None, controller=None, start=None):
-        if not self.reset_cli.service_is_ready() and not self.reset_cli.wait_for_service(timeout_sec=0.0):
-            waited_from = time.monotonic()
-            while not self.reset_cli.service_is_ready() and time.monotonic() - waited_from < 5.0:
-                await sleep_async(self.node, 0.05)
-            if not self.reset_cli.service_is_ready():
-                return None, "the arm_sim node is not running (/arm/reset unavailable)"
-        command = command or self._command
-        controller = controller or self.controller
-        (start or self._start)(target)
-        req = ResetArm.Request()
-        req.use_default_start = True
-        req.target = convert.point(target)
-        req.controller = controller
-        req.policy_version = int(self._version())
+        Returns a Future of (EpisodeResult or None, message); a coroutine may await it.
+        """
+        return self.start_episode(target, command=command, controller=controller, start=start)
+
+    def start_episode(self, target: np.ndarray, goal_handle=None, command=None, controller=None,
+                      start=None) -> Future:
+        """Start an episode towards target; returns a Future of (EpisodeResult or None, message).
+
+        The episode pre-empts this node's running one.  Nothing here blocks or awaits: the reset's
+        answer, the states and the result arrive as callbacks.
+        """
         done = Future()
+        pending = _Active(episode_id=-1, target=target, done=done, command=command or self._command,
+                          controller=controller or self.controller, goal_handle=goal_handle,
+                          started=time.monotonic())
+        pending.start = start or self._start
         # Claim the episode before the reset answers, so this node's previous episode is known pre-empted.
-        previous = self.active
-        pending = _Active(episode_id=-1, target=target, done=done, command=command, controller=controller,
-                          goal_handle=goal_handle, started=time.monotonic())
-        self.active = pending
-        resp = await self.reset_cli.call_async(req)
+        previous, self.active = self.active, pending
         if previous is not None and not previous.done.done():
             previous.done.set_result((None, "preempted by a newer goal"))
+        self._when_simulator_ready(pending, time.monotonic() + 5.0)
+        return done
+
+    def _when_simulator_ready(self, pending: _Active, deadline: float) -> None:
+        if self.active is not pending:
+            return _finish(pending, None, "preempted by a newer goal")
+        if self.reset_cli.service_is_ready():
+            return self._reset(pending)
+        if time.monotonic() >= deadline:
+            self.active = None
+            return _finish(pending, None, "the arm_sim node is not running (/arm/reset unavailable)")
+        timer = None
+
+        def retry():
+            timer.cancel()
+            self.node.destroy_timer(timer)
+            self._when_simulator_ready(pending, deadline)
+
+        timer = self.node.create_timer(0.05, retry)
+
+    def _reset(self, pending: _Active) -> None:
+        pending.start(pending.target)
+        req = ResetArm.Request()
+        req.use_default_start = True
+        req.target = convert.point(pending.target)
+        req.controller = pending.controller
+        req.policy_version = int(self._version())
+        self.reset_cli.call_async(req).add_done_callback(lambda f: self._on_reset(pending, f))
+
+    def _on_reset(self, pending: _Active, fut) -> None:
+        try:
+            resp = fut.result()
+        except Exception as exc:  # noqa: BLE001 - reported as the episode's outcome
+            resp, why = None, f"{type(exc).__name__}: {exc}"
+        else:
+            why = resp.message if resp is not None else "no answer"
         if resp is None or not resp.success:
             if self.active is pending:
                 self.active = None
-            return None, f"reset refused: {resp.message if resp else 'no answer'}"
+            return _finish(pending, None, f"reset refused: {why}")
         if self.active is not pending:
-            return None, "preempted by a newer goal"
+            return _finish(pending, None, "preempted by a newer goal")
         pending.episode_id = int(resp.episode_id)
         self._send(resp.state)
-        result_msg, message = await done
-        if self.active is pending:
-            self.active = None
-        return result_msg, message
 
     def state_callback(self, msg: ArmState):
         self.last_state_episode = int(msg.episode_id)
@@ -191,7 +237,9 @@ class ReachServer:
         self.command_pub.publish(convert.command_msg(self.node.get_clock().now().to_msg(), u,
                                                      act.controller, self._version(), act.episode_id,
                                                      msg.step))
-        if act.goal_handle is not None:
+        now = time.monotonic()
+        if act.goal_handle is not None and (msg.step == 0 or now - act.last_feedback >= FEEDBACK_PERIOD):
+            act.last_feedback = now
             fb = Reach.Feedback()
             fb.distance = float(np.linalg.norm(state["hand"] - act.target))
             fb.elapsed = float(msg.step * self.params.dt_control)
@@ -206,7 +254,13 @@ class ReachServer:
             self._on_result(msg)
         if act is None or msg.episode_id != act.episode_id or act.done.done():
             return
+        self.active = None
         act.done.set_result((msg, f"episode {msg.episode_id}: {msg.outcome}"))
+
+
+def _finish(pending: _Active, result_msg, message: str) -> None:
+    if not pending.done.done():
+        pending.done.set_result((result_msg, message))
 
 
 async def sleep_async(node, seconds: float):

@@ -28,9 +28,9 @@ from .settings import NOPSSettings
 class NOPSPlannerNode(Node):
     """Thin ROS wrapper of nops_planner.NOPSPlanner."""
 
-    #: SingleThreadedExecutor: rclpy 7.1's EventsExecutor re-runs a task awaiting an unfinished future
-    #: in a tight loop (ros2/rclpy#1405), and the Reach action awaits the episode (bench_ros_loop.py)
-    executor_kind = "single"
+    #: EventsExecutor (measured fastest, benchmarks/bench_ros_loop.py): the Reach action runs on
+    #: callbacks, so no task awaits across an episode (the ros2/rclpy#1405 busy loop of rclpy 7.1)
+    executor_kind = "events"
 
     def __init__(self, **kwargs):
         super().__init__("nops_planner", **kwargs)

@@ -36,11 +36,16 @@ needs_ros = pytest.mark.skipif(not ROS, reason="rclpy or the built adaptive_reac
 
 
 class Spinner:
-    """Spins an executor in a background thread while a test talks to its nodes."""
+    """Spins an executor in a background thread while a test talks to its nodes.
 
-    def __init__(self, *nodes):
-        import rclpy.executors
-        self.executor = rclpy.executors.SingleThreadedExecutor()
+    The executor is the one the nodes run on in their processes (their class's `executor_kind`, else
+    events, as arm_sim.convert.run_node picks it; "single" when they disagree).
+    """
+
+    def __init__(self, *nodes, kind=None):
+        from arm_sim.convert import make_executor
+        kinds = {getattr(n, "executor_kind", "events") for n in nodes}
+        self.executor = make_executor(kind or (kinds.pop() if len(kinds) == 1 else "single"))
         for n in nodes:
             self.executor.add_node(n)
         self._stop = threading.Event()
