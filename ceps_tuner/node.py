@@ -41,7 +41,8 @@ class CEPSTunerNode(Node):
     """Thin ROS wrapper of ceps_tuner.online.OnlineAdapter."""
 
     #: SingleThreadedExecutor: rclpy 7.1's EventsExecutor re-runs a task awaiting an unfinished future
-    #: in a tight loop (ros2/rclpy#1405), and the Reach action awaits the episode (bench_ros_loop.py)
+    #: in a tight loop (ros2/rclpy#1405), and the tuner's Adapt action awaits its tuning thread and its
+    #: check episode (it is not on the control loop's hot path)
     executor_kind = "single"
 
     def __init__(self, **kwargs):
@@ -55,8 +56,10 @@ class CEPSTunerNode(Node):
         d("save_dir", "policies/versions", ParameterDescriptor(description="every accepted version goes here"))
         d("seed", 0, ParameterDescriptor(description="seed of the tuner's generator"))
         d("check_episode", True, ParameterDescriptor(description="check candidates by a real episode"))
-        d("weighting", "binary", ParameterDescriptor(
-            description="LCEPS weights: binary (the paper), share (classifiers the L movements use move less) or exclusive (they do not move)"))
+        d("weighting", "protected", ParameterDescriptor(
+            description="LCEPS weights: binary (the paper), share (classifiers the L movements use move less), "
+                        "exclusive (they do not move) or protected (every matched classifier moves, only in "
+                        "directions the L movements do not see: the default, it keeps the rest of the workspace)"))
         d("goal_weight", 0.0, ParameterDescriptor(
             description="search cost J + goal_weight x closest approach to the goal set (m); 0 = the paper's"))
         convert.declare_dataclass_parameters(self, CEMSettings, prefix="cem.")

@@ -16,7 +16,10 @@ The caller owns the rollouts and provides two callables:
     matched(theta_mean (D,), target (2,)) -> w (D,) in [0, 1]          (LCEPS only)
         runs one episode of the mean policy on the target and returns, per parameter, the weight of
         its classifier (the paper: 1 if the classifier matched any state of that trajectory, else 0,
-        expanded over the classifier's slice of theta). Counted as one episode.
+        expanded over the classifier's slice of theta). Counted as one episode. It may instead
+        return an object with `weights` (D,) and `project(deltas (N, D)) -> (N, D)`
+        (ceps_tuner.protected.LocalSpace): the samples' perturbations from the mean are then
+        projected before they are evaluated (and its `episodes`, if present, is the count).
 
 GCEPS iteration k: samples theta_i ~ N(mu_k, sigma2_k); J(theta_i) = (1/M) sum_m J_m(theta_i); CEM
 update of every parameter (w = 1).
@@ -462,8 +465,9 @@ class LCEPS(_Search):
         def step(cem, rng):
             m = selector.select()
             target = self.targets[m].copy()
-            w = np.asarray(matched(cem.distribution.mean, _read_only(target.copy())),
-                           dtype=np.float64)
+            space = matched(cem.distribution.mean, _read_only(target.copy()))
+            project = getattr(space, "project", None)
+            w = np.asarray(space.weights if project is not None else space, dtype=np.float64)
             if w.shape != (dim,):
                 raise ValueError(f"matched must return weights of shape ({dim},), got {w.shape}")
             if not np.isfinite(w).all() or (w < 0.0).any() or (w > 1.0).any():
@@ -475,6 +479,9 @@ class LCEPS(_Search):
                         "episodes": 1}
             batch, samples = _ask_batch(cem, rng, w, s.evaluate_mean)
             n = samples.shape[0]
+            if project is not None:   # perturbations restricted to a subspace (ceps_tuner.protected)
+                mean = cem.distribution.mean
+                samples[:] = mean + project(samples - mean)
             costs = _costs(evaluate, batch, target[None])[:, 0]
             mean_cost = math.nan
             if s.evaluate_mean:
@@ -483,7 +490,8 @@ class LCEPS(_Search):
             selector.update(m, mean_cost, costs[:n])
             return {"target": m, "best_cost": rec.best_cost, "mean_cost": rec.mean_cost,
                     "mean_policy_cost": mean_cost, "n_active": rec.n_active,
-                    "n_nonfinite": rec.n_nonfinite, "episodes": costs.size + 1}
+                    "n_nonfinite": rec.n_nonfinite,
+                    "episodes": costs.size + int(getattr(space, "episodes", 1))}
 
         return self._loop(step, cem, rng, progress, cancel, episodes0, target_costs, t0,
                           False, on_iteration)

@@ -18,6 +18,7 @@ import numpy as np
 from arm_sim import ArmParams, rollout
 
 from .cem import CEMSettings
+from .protected import protected_space
 from .search import GCEPS, LCEPS, SearchResult, SearchSettings
 
 METHODS = ("lceps", "gceps", "lceps-active")
@@ -27,7 +28,10 @@ METHODS = ("lceps", "gceps", "lceps-active")
 #: move little and the rest of the workspace keeps its behaviour).
 #: 'exclusive' (ours): 1 only on classifiers this episode matched and none of the reference episodes
 #: did, so the reference targets' episodes (and their costs) stay exactly as they were.
-WEIGHTINGS = ("binary", "share", "exclusive")
+#: 'protected' (ours, ceps_tuner.protected): every classifier this episode matched, but perturbed only
+#: in the directions of its weights that the reference episodes see protected_ratio times less than
+#: this one, so the reference movements keep their commands while the shared classifiers still move.
+WEIGHTINGS = ("binary", "share", "exclusive", "protected")
 
 
 def batched_rollouts(policy, params: ArmParams, thetas: np.ndarray, targets: np.ndarray,
@@ -50,10 +54,10 @@ class PolicyEvaluator:
     def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
                  weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
                  goal_weight: float = 0.0, guard_targets: Optional[np.ndarray] = None,
-                 guard_weight: float = 0.0):
+                 guard_weight: float = 0.0, protected_ratio: float = 1000.0):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
-        if weighting in ("share", "exclusive") and reference_targets is None:
+        if weighting in ("share", "exclusive", "protected") and reference_targets is None:
             raise ValueError(f"the {weighting!r} weighting needs reference targets (e.g. the learning set L)")
         self.policy = policy
         self.params = params or policy.params
@@ -61,6 +65,7 @@ class PolicyEvaluator:
         self.weighting = weighting
         self.reference_targets = None if reference_targets is None else np.asarray(reference_targets, float)
         self.goal_weight = float(goal_weight)
+        self.protected_ratio = float(protected_ratio)
         self.episodes = 0
         # Guard (ours): every candidate also runs on guard_targets, and its search cost grows by
         # guard_weight x the mean increase of J there over the starting policy's (never a bonus), so a
@@ -110,8 +115,12 @@ class PolicyEvaluator:
         return counts
 
     def matched(self, theta: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """LCEPS weights w (D,) of theta's episode to target (see WEIGHTINGS)."""
+        """LCEPS weights w (D,) of theta's episode to target (see WEIGHTINGS); for 'protected' a
+        ceps_tuner.protected.LocalSpace (weights and a projection of the perturbations)."""
         target = np.asarray(target, dtype=float).reshape(1, 2)
+        if self.weighting == "protected":
+            self.episodes += 1 + len(self.reference_targets)   # protected_space's two rollouts
+            return protected_space(self.policy, theta, target, self.reference_targets, self.protected_ratio)
         own = self._match_counts(theta, target)[0]
         if self.weighting == "binary":
             per_classifier = (own > 0).astype(float)
@@ -137,7 +146,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          var0: Optional[np.ndarray] = None, weighting: str = "binary",
          reference_targets: Optional[np.ndarray] = None,
          goal_weight: float = 0.0, on_iteration: Optional[Callable] = None,
-         guard_targets: Optional[np.ndarray] = None, guard_weight: float = 0.0) -> tuple[np.ndarray, SearchResult]:
+         guard_targets: Optional[np.ndarray] = None, guard_weight: float = 0.0,
+         protected_ratio: float = 1000.0) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
@@ -145,7 +155,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     weighting, reference_targets: LCEPS weights (see WEIGHTINGS). goal_weight: the search cost is
     J + goal_weight * (closest approach to the goal set, m) so that a target nobody reaches yet still
     has a gradient (0 = the paper's cost). guard_targets, guard_weight: the search cost also pays
-    guard_weight x the mean rise of J on guard_targets (see PolicyEvaluator). on_iteration(record,
+    guard_weight x the mean rise of J on guard_targets (see PolicyEvaluator). protected_ratio: the
+    'protected' weighting's eigenvalue threshold (ceps_tuner.protected). on_iteration(record,
     mean): see ceps_tuner.search.
     """
     if method not in METHODS:
@@ -158,7 +169,7 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
                             target_selection="active" if method == "lceps-active" else "sweep")
     evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets,
                                 goal_weight=goal_weight, guard_targets=guard_targets,
-                                guard_weight=guard_weight)
+                                guard_weight=guard_weight, protected_ratio=protected_ratio)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(

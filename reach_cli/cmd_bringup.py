@@ -13,9 +13,10 @@ import time
 from pathlib import Path
 
 
-#: The live tuner's settings: the paper's sigma2_0 = 0.1 is too wide for these weights (it makes the
-#: policy worse within a few iterations; see the README), 0.001 improves it.
-TUNER_DEFAULTS = {"cem.sigma2_init": 0.001}
+#: The live tuner's settings: protected LCEPS (the node's default weighting) with sigma2_0 = 0.01. The
+#: paper's mask needs 0.001 (0.1 makes the policy worse within a few iterations, see the README); the
+#: protected directions can be explored wider without touching the L movements.
+TUNER_DEFAULTS = {"cem.sigma2_init": 0.01}
 
 
 def add_arguments(p) -> None:

@@ -28,20 +28,26 @@ import numpy as np
 #: Sizes and budgets. iterations: XCSF training; exp2_iterations: CEPS iterations per (method, target);
 #: exp3_gceps_iterations: GCEPS iterations over T (N x (M + 1) episodes each); the LCEPS runs of
 #: experiment 3 get the same number of episodes; grid: the map's grid size; goal_weight: the shaping
-#: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's.
+#: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's;
+#: protected_sigma2_init: LCEPS-PROTECTED's sigma2_0 (its perturbations are confined to directions the L
+#: movements do not see, so it can explore 10x wider than the paper's mask, which breaks L at 0.01).
 PROFILES = {
     "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share",),
               "exp3_gceps_iterations": 2, "samples": 100,
-              "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
+              "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
+              "protected_sigma2_init": 0.01},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
               "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
+              "protected_sigma2_init": 0.01,
               "exp3_stride": 8},
     "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
-              "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6},
+              "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
+              "protected_sigma2_init": 0.01},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
-EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-share", "lceps", "share"),
+EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-protected", "lceps", "protected"),
+                ("lceps-share", "lceps", "share"),
                 ("lceps-exclusive", "lceps", "exclusive"), ("gceps", "gceps", "binary"))
 
 
@@ -259,9 +265,10 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
     return exp1, (time.perf_counter() - t0) / len(L)
 
 
-def _cem(prof):
+def _cem(prof, weighting: str = "binary"):
     from ceps_tuner.cem import CEMSettings
-    return CEMSettings(n_samples=prof["samples"], sigma2_init=prof["sigma2_init"],
+    s2 = prof["protected_sigma2_init"] if weighting == "protected" else prof["sigma2_init"]
+    return CEMSettings(n_samples=prof["samples"], sigma2_init=s2,
                        elite_fraction=prof["elite_fraction"], sigma2_noise=prof["sigma2_noise"])
 
 
@@ -288,7 +295,7 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
                 continue
             t0 = time.perf_counter()
             theta, sr = tune(pid, method, target, np.random.default_rng(seed),
-                             iterations=prof["exp2_iterations"], cem=_cem(prof), weighting=weighting,
+                             iterations=prof["exp2_iterations"], cem=_cem(prof, weighting), weighting=weighting,
                              reference_targets=L, goal_weight=prof["goal_weight"],
                              progress=_iteration_printer(f"{label} on {tname}", prof["exp2_iterations"]))
             t_tune += time.perf_counter() - t0
@@ -429,7 +436,9 @@ def _report(r: dict) -> str:
               "From the DAgger policy. LCEPS is the paper's (binary mask: every classifier that matched the "
               "target's episode); LCEPS-SHARE (ours) weights each classifier by its share of matches "
               "against the L episodes; LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
-              "episode and none of the L episodes, so every L episode stays exactly as it was. Search cost "
+              "episode and none of the L episodes, so every L episode stays exactly as it was; LCEPS-PROTECTED "
+              "(ours) moves every matched classifier but only in the directions of its weights that the L "
+              f"episodes see {1000:g} times less than the target's (sigma2_0 {s.get('protected_sigma2_init', '-')}). Search cost "
               f"J + {s['goal_weight']} x (closest approach to the goal set, m); every J reported is the task's.",
               "",
               "| method | target | J on target before -> after (NOPS) | reached | gap closed | J on L before -> "

@@ -20,9 +20,13 @@ def add_arguments(p) -> None:
     p.add_argument("--samples", type=int, default=None, help="samples per iteration (paper: 100)")
     p.add_argument("--sigma2-init", type=float, default=None, help="initial variance (paper: 0.1)")
     p.add_argument("--elite-fraction", type=float, default=None, help="CEM elite fraction rho (paper: 0.8)")
-    p.add_argument("--weighting", default="binary", choices=["binary", "share", "exclusive"],
+    p.add_argument("--weighting", default="binary", choices=["binary", "share", "exclusive", "protected"],
                    help="LCEPS classifier weights: binary (the paper), share or exclusive (ours: classifiers the L "
-                        "movements use move less, or not at all)")
+                        "movements use move less, or not at all), protected (ours: every matched classifier, "
+                        "perturbed only in the directions the L movements do not see)")
+    p.add_argument("--protected-ratio", type=float, default=1000.0,
+                   help="protected: a kept direction changes the target's commands this many times more "
+                        "than an average L episode's")
     p.add_argument("--goal-weight", type=float, default=0.0,
                    help="search cost J + this x closest approach to the goal set (m); 0 = the paper's J")
 
@@ -59,7 +63,8 @@ def run(args) -> int:
     t0 = time.perf_counter()
     theta, result = tune(policy, args.method, targets, np.random.default_rng(args.seed),
                          iterations=args.iterations, time_limit=args.time_limit, cem=cem, progress=progress,
-                         weighting=args.weighting, reference_targets=L, goal_weight=args.goal_weight)
+                         weighting=args.weighting, reference_targets=L, goal_weight=args.goal_weight,
+                         protected_ratio=args.protected_ratio)
     elapsed = time.perf_counter() - t0
     after = {"targets": evaluate_theta(policy, theta, targets), "L": evaluate_theta(policy, theta, L)}
     tuned = policy.copy()
@@ -78,6 +83,7 @@ def run(args) -> int:
                             "mean_policy_cost": r.mean_policy_cost, "target": r.target, "elapsed": r.elapsed,
                             "episodes": r.total_episodes} for r in result.history],
             "before": before, "after": after, "elapsed_s": elapsed, "cem": cem.to_dict(),
-            "weighting": args.weighting, "goal_weight": args.goal_weight})
+            "weighting": args.weighting, "goal_weight": args.goal_weight,
+                                            "protected_ratio": args.protected_ratio})
         print(f"wrote {args.json}")
     return 0

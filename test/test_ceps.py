@@ -540,3 +540,71 @@ def test_guard_adds_the_mean_rise_of_J_on_the_guard_targets_and_nothing_for_the_
     harm = np.maximum(J - J[0], 0.0).mean(axis=1)
     assert harm[0] == 0.0 and harm[1] > 0.0
     np.testing.assert_allclose(guarded, plain + 10.0 * harm[:, None], rtol=0, atol=1e-12)
+
+
+def _command_change(pol, theta0, theta, targets):
+    """Mean over episodes of the sum over states of |y_theta(x) - y_theta0(x)|^2 along theta0's episodes."""
+    from arm_sim import rollout
+    res = rollout(pol.params, pol, targets, record=True)
+    tr = res.trajectories
+    a, b = pol.copy(), pol.copy()
+    a.set_param_vector(theta0)
+    b.set_param_vector(theta)
+    total = 0.0
+    for e in range(len(targets)):
+        k = int(res.steps[e])
+        x = pol.features(tr.q[e, :k + 1], tr.qd[e, :k + 1], np.broadcast_to(targets[e], (k + 1, 2)))
+        total += float(((b.model.predict(x) - a.model.predict(x)) ** 2).sum())
+    return total / len(targets)
+
+
+def test_protected_space_moves_the_target_and_hardly_the_reference_episodes():
+    from pathlib import Path
+    from arm_sim import ArmParams, make_target_sets
+    from ceps_tuner.protected import protected_space
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(Path(__file__).resolve().parent.parent / "policies" / "pi_dagger.npz")
+    sets = make_target_sets(ArmParams())
+    L, B = sets["L"], sets["B"][None]
+    theta0 = pol.get_param_vector().copy()
+    space = protected_space(pol, theta0, B[0], L, ratio=1000.0)
+    n1 = pol.model.n_in + 1
+    assert 0 < space.dimension < int((space.weights > 0).sum())       # some directions dropped, some kept
+    assert space.episodes == 1 + len(L)
+    for v in space.bases.values():                                     # orthonormal bases
+        np.testing.assert_allclose(v.T @ v, np.eye(v.shape[1]), atol=1e-10)
+    rng = np.random.default_rng(5)
+    delta = rng.normal(0.0, 0.1, (3, theta0.size))
+    projected = space.project(delta.copy())
+    np.testing.assert_array_equal(projected[:, space.weights == 0], 0.0)   # unmatched classifiers stay
+    np.testing.assert_allclose(space.project(projected.copy()), projected, atol=1e-12)   # a projection
+    ratios = []
+    for d in projected:
+        on_b = _command_change(pol, theta0, theta0 + d, B)
+        on_l = _command_change(pol, theta0, theta0 + d, L)
+        assert on_b > 0 and on_l < on_b / 100.0, (on_b, on_l)
+        ratios.append(on_l / on_b)
+    # the paper's mask (every classifier B's episode matched, all directions) moves L far more
+    from ceps_tuner.tuning import PolicyEvaluator
+    blunt = delta[0] * PolicyEvaluator(pol).matched(theta0, B[0])
+    blunt_ratio = _command_change(pol, theta0, theta0 + blunt, L) / _command_change(pol, theta0, theta0 + blunt, B)
+    assert blunt_ratio > 10 * max(ratios), (blunt_ratio, ratios)
+    assert n1 == space.block[1]
+
+
+def test_protected_lceps_improves_B_and_keeps_L():
+    from pathlib import Path
+    from arm_sim import ArmParams, make_target_sets
+    from ceps_tuner.tuning import evaluate_thetas, tune
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(Path(__file__).resolve().parent.parent / "policies" / "pi_dagger.npz")
+    sets = make_target_sets(ArmParams())
+    L, B = sets["L"], sets["B"][None]
+    theta0 = pol.get_param_vector().copy()
+    theta, res = tune(pol, "lceps", B, np.random.default_rng(0), iterations=8,
+                      cem=CEMSettings(n_samples=30, sigma2_init=0.01, elite_fraction=0.2, sigma2_noise=1e-6),
+                      weighting="protected", reference_targets=L, goal_weight=0.2)
+    assert res.history[0].episodes == 31 + 1 + len(L)
+    before, after = evaluate_thetas(pol, np.stack([theta0, theta]), np.vstack([B, L]))["J"]
+    assert after[0] < before[0]                                                  # B improved
+    assert abs(after[1:].mean() - before[1:].mean()) <= 0.005 * abs(before[1:].mean())   # L kept (0.5 %)

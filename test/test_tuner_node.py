@@ -22,9 +22,10 @@ def test_adapt_on_B_improves_and_the_policy_node_reports_the_new_version(ros_con
     pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY))])
     tuner = CEPSTunerNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY)),
                                                Parameter("online", value=False),
-                                               # The paper's sigma2_0 = 0.1 is too wide for these weights
-                                               # (it makes the policy worse in 8 iterations): see README.
-                                               Parameter("cem.sigma2_init", value=0.001),
+                                               # the node's default weighting (protected) at bringup's
+                                               # sigma2_0 (the paper's 0.1 with the paper's mask makes the
+                                               # policy worse in 8 iterations: see README)
+                                               Parameter("cem.sigma2_init", value=0.01),
                                                Parameter("save_dir", value=str(tmp_path / "versions"))])
     spin = Spinner(sim, pol, tuner)
     client = RosClient("test_tuner_client")
