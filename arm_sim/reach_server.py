@@ -46,6 +46,7 @@ class _Active:
     cancelled: bool = False
     start: Optional[Callable] = None
     last_feedback: float = -math.inf
+    timed_out: bool = False      #: ended by the goal's time_limit
 
 
 class ReachServer:
@@ -104,7 +105,7 @@ class ReachServer:
     def accepted_callback(self, goal_handle):
         target = convert.point_xy(goal_handle.request.target)
         done = self.start_episode(target, goal_handle=goal_handle)
-        self._goal_outcomes[bytes(goal_handle.goal_id.uuid)] = done
+        self._goal_outcomes[bytes(goal_handle.goal_id.uuid)] = (done, self.active)
         done.add_done_callback(lambda _f: goal_handle.execute())
 
     def goal_callback(self, msg: PointStamped):
@@ -117,8 +118,11 @@ class ReachServer:
 
     def execute_callback(self, goal_handle):
         """Called once the episode is over (accepted_callback): build the action's result."""
-        done = self._goal_outcomes.pop(bytes(goal_handle.goal_id.uuid), None)
+        done, act = self._goal_outcomes.pop(bytes(goal_handle.goal_id.uuid), (None, None))
         result_msg, message = done.result() if done is not None and done.done() else (None, "no episode")
+        if act is not None and act.timed_out and result_msg is not None:
+            message = f"episode {result_msg.episode_id}: time limit {goal_handle.request.time_limit:g} s reached"
+            result_msg.outcome = "time_limit"
         res = Reach.Result()
         res.message = message
         if result_msg is not None:
@@ -130,7 +134,7 @@ class ReachServer:
             goal_handle.canceled()
         elif goal_handle.is_cancel_requested:
             goal_handle.canceled() if result_msg is None else goal_handle.abort()
-        elif result_msg is not None and result_msg.outcome in ("reached", "timeout"):
+        elif result_msg is not None and result_msg.outcome in ("reached", "timeout", "time_limit"):
             goal_handle.succeed()
         else:
             goal_handle.abort()
@@ -216,8 +220,12 @@ class ReachServer:
         act = self.active
         if act is None or act.episode_id < 0 or msg.episode_id != act.episode_id:
             return
-        if act.goal_handle is not None and act.goal_handle.is_cancel_requested and not act.cancelled:
+        limit = float(act.goal_handle.request.time_limit) if act.goal_handle is not None else 0.0
+        over_time = limit > 0.0 and msg.step * self.params.dt_control >= limit - 1e-12
+        if act.goal_handle is not None and (act.goal_handle.is_cancel_requested or over_time) \
+                and not act.cancelled:
             act.cancelled = True
+            act.timed_out = over_time and not act.goal_handle.is_cancel_requested
             req = ResetArm.Request()
             req.use_default_start = True
             req.target = convert.point((math.nan, math.nan))

@@ -119,3 +119,14 @@ def test_save_service_writes_the_running_policy(system, tmp_path):
     assert r.success and Path(r.path).exists()
     back = XCSFPolicy.load(r.path)
     np.testing.assert_array_equal(back.get_param_vector(), pol.runtime.policy.get_param_vector())
+
+
+def test_reach_time_limit_ends_the_episode_after_that_much_simulated_time(system):
+    sim, pol, client = system
+    B = make_target_sets()["B"]                # pi0 does not reach B: it would run T_max
+    ok, res = client.reach(B, controller="policy", time_limit=0.1)
+    assert ok, res
+    r = res.result
+    assert r.outcome == "time_limit" and not r.reached and "time limit" in res.message
+    assert r.steps == round(0.1 / ArmParams().dt_control)
+    assert not res.success
