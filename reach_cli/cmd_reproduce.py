@@ -32,7 +32,7 @@ import numpy as np
 #: protected_sigma2_init: LCEPS-PROTECTED's sigma2_0 (its perturbations are confined to directions the L
 #: movements do not see, so it can explore 10x wider than the paper's mask, which breaks L at 0.01).
 PROFILES = {
-    "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share",),
+    "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share", "lceps-exclusive"),
               "exp3_gceps_iterations": 2, "samples": 100,
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.01},
@@ -346,13 +346,17 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
     T = T[::stride]
     episodes = k_g * (n_samples + 1) * len(T)
     k_l = int(round(episodes / (n_samples + 2)))      # LCEPS: N samples + the mean + the matched episode
-    runs = [("gceps", "dagger", "gceps", k_g), ("lceps", "dagger", "lceps", k_l),
-            ("lceps-active", "dagger", "lceps-active", k_l),
-            ("gceps", "pi0", "gceps", k_g), ("lceps-active", "pi0", "lceps-active", k_l)]
-    exp3: dict = {"targets": len(T), "episodes_per_run": episodes, "gceps_iterations": k_g, "lceps_iterations": k_l, "runs": {}}
+    # protected LCEPS also runs the mean policy on every L target to find its subspace
+    k_p = int(episodes // (n_samples + 2 + len(L)))
+    runs = [("gceps", "dagger", "gceps", k_g, "binary"), ("lceps", "dagger", "lceps", k_l, "binary"),
+            ("lceps-active", "dagger", "lceps-active", k_l, "binary"),
+            ("lceps-active-protected", "dagger", "lceps-active", k_p, "protected"),
+            ("gceps", "pi0", "gceps", k_g, "binary"), ("lceps-active", "pi0", "lceps-active", k_l, "binary")]
+    exp3: dict = {"targets": len(T), "episodes_per_run": episodes, "gceps_iterations": k_g, "lceps_iterations": k_l,
+                  "protected_iterations": k_p, "runs": {}}
     curves: dict = {}
     t_tune = 0.0
-    for label, start, method, iters in runs:
+    for label, start, method, iters, weighting in runs:
         pol = pid if start == "dagger" else pi0
         every = max(1, iters // 10)
         snaps = [(0, 0.0, 0, pol.get_param_vector().copy())]
@@ -362,7 +366,8 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
                 snaps.append((record.iteration + 1, record.elapsed, record.total_episodes, mean.copy()))
 
         t0 = time.perf_counter()
-        _, sr = tune(pol, method, T, np.random.default_rng(seed), iterations=iters, cem=_cem(prof),
+        _, sr = tune(pol, method, T, np.random.default_rng(seed), iterations=iters, cem=_cem(prof, weighting),
+                     weighting=weighting, reference_targets=L if weighting != "binary" else None,
                      reference_costs=ref_T if method == "lceps-active" else None,
                      goal_weight=prof["goal_weight"], on_iteration=keep,
                      progress=_iteration_printer(f"{label} over T from {start}", iters))
@@ -374,7 +379,7 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
                   "L_success": float(evL["reached"][i].mean())}
                  for i, (it, el, ep, _) in enumerate(snaps)]
         name = f"{label}_from_{start}"
-        exp3["runs"][name] = {"method": method, "start": start, "iterations": sr.iterations,
+        exp3["runs"][name] = {"method": label, "weighting": weighting, "start": start, "iterations": sr.iterations,
                               "episodes": sr.total_episodes, "elapsed_s": sr.elapsed,
                               "T_J_std_after": float(evT["J"][-1].std()), "L_J_std_after": float(evL["J"][-1].std()),
                               "curve": curve}
@@ -457,7 +462,9 @@ def _report(r: dict) -> str:
               for m, _, _ in EXP2_METHODS if f"{m}_{tg}" in e2]
     lines += ["", "## Experiment 3: adaptation over the workspace (Table I, Fig. 7)", "",
               f"Equal budgets of {e3['episodes_per_run']} episodes: GCEPS {e3['gceps_iterations']} iterations "
-              f"over the {e3['targets']} T targets, LCEPS {e3['lceps_iterations']} iterations of one target each.", "",
+              f"over the {e3['targets']} T targets, LCEPS {e3['lceps_iterations']} iterations of one target each "
+              f"(protected LCEPS {e3.get('protected_iterations', '-')}: each also runs the mean policy on the L "
+              "targets to find the directions they do not see, and protects L only).", "",
               "| method | from | J over T before -> after | success on T | J over L before -> after | "
               "success on L | wall time |", "|---|---|---|---|---|---|---|"]
     for name, v in e3["runs"].items():

@@ -63,10 +63,12 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     chosen = [r for r in d["dagger_rounds"] if r["chosen"]]
     assert len(chosen) == 1 and chosen[0]["L"]["success"] >= d["dagger_rounds"][0]["L"]["success"]
     assert d["experiment1"]["dagger_L"]["success"] > 0.8
-    assert {"lceps_A", "lceps-share_A", "lceps-exclusive_A", "gceps_A", "lceps_B", "lceps-share_B", "lceps-exclusive_B", "gceps_B", "nops"} == set(d["experiment2"])
+    assert {f"{m}_{t}" for m in ("lceps", "lceps-protected", "lceps-share", "lceps-exclusive", "gceps")
+            for t in "AB"} | {"nops"} == set(d["experiment2"])
     runs = d["experiment3"]["runs"]
-    assert {"gceps_from_dagger", "lceps_from_dagger", "lceps-active_from_dagger", "gceps_from_pi0",
-            "lceps-active_from_pi0"} == set(runs)
+    assert {"gceps_from_dagger", "lceps_from_dagger", "lceps-active_from_dagger",
+            "lceps-active-protected_from_dagger", "gceps_from_pi0", "lceps-active_from_pi0"} == set(runs)
+    assert runs["lceps-active-protected_from_dagger"]["weighting"] == "protected"
     for r in runs.values():   # equal episode budgets, a curve from the start to the end
         assert r["curve"][0]["episodes"] == 0 and r["curve"][-1]["iteration"] == r["iterations"]
         # within one iteration of the budget (an LCEPS iteration whose mean episode matched no
