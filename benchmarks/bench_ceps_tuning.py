@@ -7,7 +7,11 @@ GCEPS iteration is one batched rollout of N + 1 parameter vectors x 94 targets =
 LCEPS iteration is the mean policy's recorded episode (the match) plus N + 1 episodes on one target.
 Baseline, measured in the same run: the same 9,494 episodes with a single shared theta (plain
 rollout, no per-episode parameters), i.e. what per-sample theta costs on top of a policy evaluation.
-Run: python benchmarks/bench_ceps_tuning.py [--samples N] [--iterations K] [--policy FILE]
+The goal (issue 5) is <= 10 s per GCEPS iteration on one core; it was set on a machine where the
+baseline took 8.1 s, so the run also reports the machine-independent form, GCEPS <= 10 / 8.1 = 1.23 x
+the baseline of the same run. With --repeat R the baseline and the GCEPS iterations are measured R
+times, interleaved, and the fastest of each is reported (another job on the machine only slows a run).
+Run: python benchmarks/bench_ceps_tuning.py [--samples N] [--iterations K] [--repeat R] [--policy FILE]
 """
 
 import argparse
@@ -26,6 +30,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=100, help="N")
     ap.add_argument("--iterations", type=int, default=3, help="iterations timed per search")
+    ap.add_argument("--repeat", type=int, default=1, help="measurements of baseline and GCEPS (fastest kept)")
     ap.add_argument("--policy", default=str(_common.ROOT / "policies" / "pi_dagger.npz"))
     args = ap.parse_args()
     print(f"bench_ceps_tuning: {_common.pin_one_core()}, N = {args.samples}, policy {args.policy}")
@@ -37,10 +42,12 @@ def main():
     print(f"policy: {pol.n_classifiers} classifiers, D = {pol.get_param_vector().size}")
     targets = np.tile(T, (n + 1, 1))
     rollout(p, pol, T[:4])                                     # warm-up (numba kernels)
-    t0 = time.perf_counter()
-    rollout(p, pol, targets)
-    base = time.perf_counter() - t0
     cem = CEMSettings(n_samples=n, sigma2_init=0.001)
+
+    def baseline():
+        t0 = time.perf_counter()
+        rollout(p, pol, targets)
+        return time.perf_counter() - t0
 
     def per_iteration(method, tg, iterations=k, **kw):
         tune(pol, method, tg, np.random.default_rng(0), iterations=1, cem=cem, **kw)   # warm-up
@@ -48,7 +55,15 @@ def main():
         _, sr = tune(pol, method, tg, np.random.default_rng(0), iterations=iterations, cem=cem, **kw)
         return (time.perf_counter() - t0) / iterations, sr.total_episodes / iterations
 
-    g, g_eps = per_iteration("gceps", T)
+    bases, gs = [], []
+    for r in range(max(1, args.repeat)):
+        bases.append(baseline())
+        g, g_eps = per_iteration("gceps", T)
+        gs.append(g)
+        if args.repeat > 1:
+            print(f"  measurement {r + 1}: baseline {bases[-1]:.3f} s, GCEPS {g:.3f} s "
+                  f"({g / bases[-1]:.2f} x)", flush=True)
+    base, g = min(bases), min(gs)
     lb, lb_eps = per_iteration("lceps", sets["B"][None])
     ls, ls_eps = per_iteration("lceps", sets["B"][None], weighting="share", reference_targets=L)
     # a sweep's first 30 targets (on some the mean policy's episode matches nothing: 1 episode each)
@@ -63,6 +78,8 @@ def main():
                         ["per iteration", "s", "episodes", "episodes/s", "x baseline"]))
     print(f"\ngoal: <= 10 s per GCEPS iteration at N = 100 over T on one core: "
           f"{'met' if g <= 10 else 'NOT met'} ({g:.2f} s)")
+    print(f"machine-independent form (the goal's machine: baseline 8.1 s, so <= 1.23 x baseline): "
+          f"{'met' if g / base <= 10 / 8.1 else 'NOT met'} ({g / base:.2f} x baseline {base:.2f} s)")
     print("wall time of the paper's budgets at these rates (the paper ran 230 min of tuning):")
     print(_common.table([("GCEPS, 100 iterations over T", f"{100 * g / 60:.1f}"),
                          ("LCEPS, one sweep of T (94 iterations)", f"{94 * lt / 60:.1f}"),

@@ -1,7 +1,9 @@
 """Compiled kernels of the XCSF learner in :mod:`xcsf_policy.xcsf` (numba ``njit(cache=True)``).
 
 Everything sequential (the learning loop: matching, covering, RLS, fitness, GA, subsumption,
-deletion) and the per-row sparse work of batched prediction runs here; dense batched matching is
+deletion) and the per-row sparse work of batched prediction runs here (with, for CEPS rollouts,
+predict_params_fixed_kernel: rows whose leading inputs are fixed per group, matched on each
+group's slice of the population without the GEMM); dense batched matching is
 one float32 BLAS GEMM done by the caller (phi'(X) @ gemm_coefficients), after which each row
 keeps the classifiers not certainly outside and recomputes d^2 directly for those within the
 rounding band, so every path matches exactly like the direct formula. The notation is the one
@@ -400,6 +402,44 @@ def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
         out[k] /= norm
 
 
+@njit(cache=True, inline='always')
+def _weighted_prediction_c(x, idx, cnt, centre, Wc, s, fitness, out, z, p, dims):
+    """_weighted_prediction with the weights classifier-major and transposed: Wc (na, S, n1 m),
+    Wc[i, s, j m + k] = W_i[k, j] of sample s. Each output's sums run in the same order as in
+    _weighted_prediction (so the result is the same), the m outputs side by side (the loops
+    over k vectorise). p (m,) is scratch.
+    """
+    n = len(dims[0])
+    m = len(dims[1])
+    n1 = n + 1
+    for k in range(m):
+        out[k] = 0.0
+    if cnt == 0:
+        return
+    fsum = 0.0
+    for q in range(cnt):
+        fsum += fitness[idx[q]]
+    plain = not fsum > 0.0
+    z[0] = 1.0
+    for q in range(cnt):
+        i = idx[q]
+        f = 1.0 if plain else fitness[i]
+        for j in range(n):
+            z[j + 1] = x[j] - centre[i, j]
+        Wi = Wc[i, s]
+        for k in range(m):
+            p[k] = 0.0
+        for j in range(n1):
+            zj = z[j]
+            for k in range(m):
+                p[k] += Wi[j * m + k] * zj
+        for k in range(m):
+            out[k] += f * p[k]
+    norm = cnt if plain else fsum
+    for k in range(m):
+        out[k] /= norm
+
+
 @njit(cache=True)
 def predict_kernel(X, G, use_gemm, pop_cond, W, fitness, na, thr, out, dims):
     """Fitness-weighted prediction for each row of X (B, n) into out (B, m); W (N, m, n1)."""
@@ -421,6 +461,174 @@ def predict_params_kernel(X, G, use_gemm, sample_index, thetas, pop_cond, fitnes
         cnt = _row_match(X, b, G, use_gemm, pop_cond, na, thr, ws, dims)
         _weighted_prediction(X[b], ws[0], cnt, pop_cond[0], thetas, sample_index[b], fitness,
                              out[b], z, dims)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Prediction with fixed leading inputs (CEPS rollouts: the target inputs of an episode never change)
+# ---------------------------------------------------------------------------------------------------
+# Relative width of the band around thr inside which the sliced expanded form (slice_select) is not
+# trusted and d^2 is recomputed directly: as BAND_RTOL, ~1e5 x the rounding-error bound of the form
+# and of the direct formula, times the bound on their terms (XCSF.fixed_input_index).
+SLICE_RTOL = 2e-11
+# Rows per block of predict_params_fixed_kernel (they share one candidate selection).
+FIXED_BLOCK = 64
+
+
+@njit(cache=True, inline='always')
+def free_features(x, phi, dims, fdims):
+    """phi (nc,) = (y_a y_b for a <= b, y, 1) of the free inputs y = x[nf:]; returns |y|^2."""
+    n = len(dims[0])
+    nf = len(fdims)
+    q = 0
+    r2 = 0.0
+    for a in range(nf, n):
+        r2 += x[a] * x[a]
+        for b in range(a, n):
+            phi[q] = x[a] * x[b]
+            q += 1
+    for a in range(nf, n):
+        phi[q] = x[a]
+        q += 1
+    phi[q] = 1.0
+    return r2
+
+
+@njit(cache=True, inline='always')
+def slice_select(x, f, r2, cnt, cand, band, centre, affine, thr, idx, dx, dims):
+    """Matched classifiers among cnt candidates cand[:cnt] (ascending) into idx; the count.
+
+    f[e] is the expanded form of candidate e's d^2 on the slice at x (see fixed_input_index),
+    band[e, 0] + band[e, 1] |x[nf:]|^2 (r2) bounds its rounding error and that of the direct
+    formula: values within that band of thr are recomputed directly (d2_direct), so the result
+    is that of the direct formula.
+    """
+    kept = 0
+    for e in range(cnt):
+        d = f[e] - thr
+        bd = band[e, 0] + band[e, 1] * r2
+        if d > bd:  # certainly outside (hot loop)
+            continue
+        i = cand[e]
+        if not d < -bd:
+            if d2_direct(affine, centre, i, x, dx, thr, dims) > thr:  # in the band: recompute
+                continue
+        idx[kept] = i
+        kept += 1
+    return kept
+
+
+@njit(cache=True)
+def predict_params_fixed_kernel(X, order, group, gvals, ptr, cand, coef, band, box, sample_index,
+                                Wc, pop_cond, fitness, na, thr, out, dims, fdims):
+    """predict_params_kernel for rows whose first nf inputs are fixed per group, with the
+    weights classifier-major (Wc (na, S, n1 m), see _weighted_prediction_c).
+
+    Rows are visited in the given order, in blocks of up to FIXED_BLOCK consecutive rows of one
+    group g whose first nf inputs equal gvals[g] exactly. A block keeps those of the group's
+    candidates e in ptr[g]:ptr[g+1] (classifier cand[e], ascending) whose box (box[e]: lower
+    and upper bound of each free input over the matching region's slice, conservative) meets
+    the block's bounding box; one small GEMM gives the expanded forms (coef[e] (nc,), the
+    coefficients of free_features) of every (row, kept candidate), and slice_select matches each
+    row exactly. Any other row (inputs differ from its group's values, or group out of range)
+    is matched on the full float64 expanded form (select_matching). Returns the number of such
+    rows.
+    """
+    n = len(dims[0])
+    nf = len(fdims)
+    ny = n - nf
+    ng = gvals.shape[0]
+    nc = coef.shape[1]
+    B = order.shape[0]
+    ws = _row_workspace(n, pop_cond[2].shape[0], na)
+    idx, dx, phi, d2 = ws
+    centre = pop_cond[0]
+    affine = pop_cond[1]
+    z = np.empty(n + 1)
+    p = np.empty(len(dims[1]))
+    sel = np.empty(max(na, 1), np.int64)
+    bcand = np.empty(max(na, 1), np.int64)
+    bband = np.empty((max(na, 1), 2))
+    r2 = np.empty(FIXED_BLOCK)
+    ylo = np.empty(ny)
+    yhi = np.empty(ny)
+    nog = np.zeros((1, 1), dtype=np.float32)
+    fallback = 0
+    t = 0
+    while t < B:
+        b = order[t]
+        g = group[b]
+        ok = g >= 0 and g < ng
+        if ok:
+            for j in range(nf):
+                if X[b, j] != gvals[g, j]:
+                    ok = False
+        if not ok:
+            fallback += 1
+            cnt = _row_match(X, b, nog, False, pop_cond, na, thr, ws, dims)
+            _weighted_prediction_c(X[b], idx, cnt, centre, Wc, sample_index[b], fitness, out[b],
+                                   z, p, dims)
+            t += 1
+            continue
+        # The block: consecutive rows of group g with its fixed values, and their bounding box.
+        for a in range(ny):
+            ylo[a] = X[b, nf + a]
+            yhi[a] = X[b, nf + a]
+        stop = t + 1
+        while stop < B and stop - t < FIXED_BLOCK:
+            c = order[stop]
+            if group[c] != g:
+                break
+            same = True
+            for j in range(nf):
+                if X[c, j] != gvals[g, j]:
+                    same = False
+            if not same:
+                break
+            for a in range(ny):
+                v = X[c, nf + a]
+                if v < ylo[a]:
+                    ylo[a] = v
+                if v > yhi[a]:
+                    yhi[a] = v
+            stop += 1
+        nsel = 0
+        for e in range(ptr[g], ptr[g + 1]):
+            inside = True
+            for a in range(ny):
+                if box[e, 2 * a] > yhi[a] or box[e, 2 * a + 1] < ylo[a]:
+                    inside = False
+                    break
+            if inside:
+                sel[nsel] = e
+                nsel += 1
+        rows = stop - t
+        if nsel == 0:
+            for u in range(t, stop):
+                b = order[u]
+                _weighted_prediction_c(X[b], idx, 0, centre, Wc, sample_index[b], fitness,
+                                       out[b], z, p, dims)
+            t = stop
+            continue
+        bcoef = np.empty((nsel, nc))
+        for q in range(nsel):
+            e = sel[q]
+            for k in range(nc):
+                bcoef[q, k] = coef[e, k]
+            bband[q, 0] = band[e, 0]
+            bband[q, 1] = band[e, 1]
+            bcand[q] = cand[e]
+        feats = np.empty((rows, nc))
+        for u in range(rows):
+            r2[u] = free_features(X[order[t + u]], feats[u], dims, fdims)
+        F = np.dot(feats, bcoef.T)  # (rows, nsel) expanded forms
+        for u in range(rows):
+            b = order[t + u]
+            cnt = slice_select(X[b], F[u], r2[u], nsel, bcand, bband, centre, affine, thr, idx,
+                               dx, dims)
+            _weighted_prediction_c(X[b], idx, cnt, centre, Wc, sample_index[b], fitness, out[b],
+                                   z, p, dims)
+        t = stop
+    return fallback
 
 
 @njit(cache=True)

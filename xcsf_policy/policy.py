@@ -132,13 +132,51 @@ class XCSFPolicy:
         return np.clip(self.model.predict(x[0]), 0.0, 1.0)
 
     def with_samples(self, thetas: np.ndarray, sample_of_episode: np.ndarray) -> Callable:
-        """A rollout policy where episode b uses theta = thetas[sample_of_episode[b]] (CEPS batches)."""
-        thetas = np.ascontiguousarray(thetas, dtype=float)
+        """A rollout policy where episode b uses theta = thetas[sample_of_episode[b]] (CEPS batches).
+
+        thetas are copied (classifier-major) when the policy is made."""
+        model = self.model
+        # Classifier-major weights: the rows of one target (all samples, kept together by the
+        # kernel) then read each classifier's weights of consecutive samples from one block.
+        thetas = model.params_by_classifier(thetas)
         sample_of_episode = np.asarray(sample_of_episode, dtype=np.int64)
+        # An episode's target inputs x[:, :2] never change: each distinct target is a group whose
+        # classifiers are matched on the target's slice (XCSF.fixed_input_index), the same
+        # matches found faster. Episodes get their group on first sight (and again if their
+        # target changes, e.g. when the policy is reused for another rollout).
+        group_of_episode = np.full(sample_of_episode.shape[0], -1, dtype=np.int64)
+        cache = {"values": np.empty((0, 2)), "index": None}
+
+        def groups(x, rows):
+            values = cache["values"]
+            g = group_of_episode[rows]
+            stale = g < 0
+            stale[~stale] = np.any(x[~stale, :2] != values[g[~stale]], axis=1)
+            if cache["index"] is not None and not model.fixed_index_is_current(cache["index"]):
+                cache["index"] = model.fixed_input_index(values)   # the conditions changed
+            if stale.any():
+                new, inv = np.unique(x[stale, :2], axis=0, return_inverse=True)
+                known = {tuple(v): j for j, v in enumerate(values.tolist())}
+                fresh = [v for v in new.tolist() if tuple(v) not in known]
+                if fresh or cache["index"] is None:
+                    values = np.vstack([values, np.array(fresh, dtype=float).reshape(-1, 2)])
+                    known.update({tuple(v): j for j, v in enumerate(values.tolist())})
+                    cache["values"] = values
+                    cache["index"] = model.fixed_input_index(values)
+                ids = np.array([known[tuple(v)] for v in new.tolist()], dtype=np.int64)
+                group_of_episode[rows[stale]] = ids[inv.reshape(-1)]
+                g = group_of_episode[rows]
+            return g
 
         def policy(state, target, rows, k):
             x = self.inputs(state, target)
-            return np.clip(self.model.predict_with_params(x, thetas, sample_of_episode[rows]), 0.0, 1.0)
+            rows = np.asarray(rows, dtype=np.int64)
+            fixed = None
+            if model.n_active:
+                g = groups(x, rows)
+                fixed = (cache["index"], g)
+            return np.clip(model.predict_with_params(x, thetas, sample_of_episode[rows], fixed=fixed),
+                           0.0, 1.0)
 
         return policy
 

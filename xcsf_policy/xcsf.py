@@ -219,6 +219,24 @@ def ellipsoid_contains(outer, inner, theta_m: float = math.exp(-1.0)) -> bool:
     return bool(_k.contains(c_p, affine_p, s_p, c, s, a, -math.log(theta_m), np.empty((n, n))))
 
 
+@dataclass(frozen=True)
+class FixedInputIndex:
+    """XCSF.fixed_input_index(values): per fixed value g, the candidate classifiers
+    cand[ptr[g]:ptr[g+1]] (ascending), their sliced quadratic forms coef (nnz, nc), rounding
+    bands band (nnz, 2) and the boxes of their slices box (nnz, 2 ny) (lower, upper bound of
+    each free input), for a population of n_active classifiers."""
+
+    values: np.ndarray
+    ptr: np.ndarray
+    cand: np.ndarray
+    coef: np.ndarray
+    band: np.ndarray
+    box: np.ndarray
+    n_active: int
+    centre: np.ndarray   # the conditions it was built for (checked on use)
+    affine: np.ndarray
+
+
 class XCSF:
     """XCSF population and learner for y = f(x), x (n,), y (m,); see the module docstring."""
 
@@ -520,31 +538,160 @@ class XCSF:
                                   self._thr, out[a:b], self._dims)
         return out[0] if single else out
 
-    def predict_with_params(self, X, thetas, sample_index) -> np.ndarray:
+    def predict_with_params(self, X, thetas, sample_index, fixed=None) -> np.ndarray:
         """Prediction (B, m) where row b of X (B, n) uses theta = thetas[sample_index[b]].
 
-        thetas (S, n_params) as laid out by get_param_vector(); sample_index (B,) ints in
-        [0, S). Matching is done once; only matched (row, classifier) pairs are evaluated.
+        thetas (S, n_params) as laid out by get_param_vector(), or classifier-major
+        (na, S, n1, m) = params_by_classifier(thetas) (what the fixed path reads: pass that to
+        lay the weights out once for many calls); sample_index (B,) ints in [0, S). Matching is
+        done once; only matched (row, classifier) pairs are evaluated.
+        fixed: optional (FixedInputIndex, group (B,) ints): row b's first nf inputs are the
+        index's values[group[b]], and it is matched on that slice's candidates only (a row
+        whose inputs differ from its group's values, or whose group is out of range, is matched
+        over the whole population instead); the result is the same either way.
         """
         X, _ = self._batch(np.atleast_2d(X))
         na = self.n_active
-        thetas = np.ascontiguousarray(thetas, dtype=np.float64)
-        if thetas.ndim != 2 or thetas.shape[1] != self.n_params or thetas.shape[0] < 1:
-            raise ValueError(f"thetas must have shape (S >= 1, {self.n_params}), "
-                             f"got {thetas.shape}")
+        size = self.n_out * (self.n_in + 1)
+        thetas = np.asarray(thetas, dtype=np.float64)
+        if thetas.ndim == 4 and thetas.shape[0] == na and thetas.shape[2:] == (self.n_in + 1,
+                                                                               self.n_out):
+            Wc = np.ascontiguousarray(thetas).reshape(na, thetas.shape[1], size)
+            thetas = None
+        elif thetas.ndim == 2 and thetas.shape[1] == self.n_params:
+            thetas = np.ascontiguousarray(thetas)
+            Wc = None
+        else:
+            raise ValueError(f"thetas must have shape (S >= 1, {self.n_params}) or "
+                             f"({na}, S >= 1, {self.n_in + 1}, {self.n_out}), got {thetas.shape}")
+        n_samples = thetas.shape[0] if Wc is None else Wc.shape[1]
+        if n_samples < 1:
+            raise ValueError("thetas must hold at least one parameter vector")
         idx = np.asarray(sample_index)
         if idx.shape != (X.shape[0],) or not np.issubdtype(idx.dtype, np.integer):
             raise ValueError(f"sample_index must be integers of shape ({X.shape[0]},), "
                              f"got {idx.dtype} {idx.shape}")
-        if idx.size and (idx.min() < 0 or idx.max() >= thetas.shape[0]):
-            raise ValueError(f"sample_index must lie in [0, {thetas.shape[0]})")
+        if idx.size and (idx.min() < 0 or idx.max() >= n_samples):
+            raise ValueError(f"sample_index must lie in [0, {n_samples})")
         idx = idx.astype(np.int64, copy=False)
         out = np.zeros((X.shape[0], self.n_out))
-        if na and X.shape[0]:
-            for a, b, g, gemm in self._gemm_chunks(X):
-                _k.predict_params_kernel(X[a:b], g, gemm, idx[a:b], thetas, self._cond,
-                                         self._fitness, na, self._thr, out[a:b], self._dims)
+        if not (na and X.shape[0]):
+            return out
+        if fixed is not None:
+            index, group = fixed
+            if not self.fixed_index_is_current(index):
+                raise ValueError("fixed needs a FixedInputIndex of this population's conditions")
+            group = np.asarray(group)
+            if group.shape != (X.shape[0],) or not np.issubdtype(group.dtype, np.integer):
+                raise ValueError(f"the fixed groups must be integers of shape ({X.shape[0]},)")
+            group = group.astype(np.int64, copy=False)
+            if Wc is None:
+                Wc = self.params_by_classifier(thetas).reshape(na, n_samples, size)
+            # Rows of one group together: they read the same candidates and coefficients.
+            order = np.argsort(group, kind="stable")
+            _k.predict_params_fixed_kernel(X, order, group, index.values, index.ptr, index.cand,
+                                           index.coef, index.band, index.box, idx, Wc, self._cond,
+                                           self._fitness, na, self._thr, out, self._dims,
+                                           (0,) * index.values.shape[1])
+            return out
+        if thetas is None:   # classifier-major: back to sample-major rows
+            thetas = np.ascontiguousarray(
+                Wc.reshape(na, n_samples, self.n_in + 1, self.n_out).transpose(1, 0, 3, 2)
+            ).reshape(n_samples, -1)
+        for a, b, g, gemm in self._gemm_chunks(X):
+            _k.predict_params_kernel(X[a:b], g, gemm, idx[a:b], thetas, self._cond,
+                                     self._fitness, na, self._thr, out[a:b], self._dims)
         return out
+
+    def params_by_classifier(self, thetas) -> np.ndarray:
+        """Parameter vectors thetas (S, n_params) classifier-major: (na, S, n1, m), [i, s] = W_i^T
+        of thetas[s] (a copy)."""
+        thetas = np.asarray(thetas, dtype=np.float64)
+        if thetas.ndim != 2 or thetas.shape[1] != self.n_params:
+            raise ValueError(f"thetas must have shape (S, {self.n_params}), got {thetas.shape}")
+        S = thetas.shape[0]
+        return np.ascontiguousarray(
+            thetas.reshape(S, self.n_active, self.n_out, self.n_in + 1).transpose(1, 0, 3, 2))
+
+    def fixed_index_is_current(self, index) -> bool:
+        """True if index (a FixedInputIndex) was built for the current conditions."""
+        na = self.n_active
+        return (isinstance(index, FixedInputIndex) and index.n_active == na
+                and np.array_equal(index.centre, self._centre[:na])
+                and np.array_equal(index.affine, self._affine[:na]))
+
+    def fixed_input_index(self, values) -> "FixedInputIndex":
+        """Match index for rows whose first nf inputs take one of G fixed values (G, nf).
+
+        For each value t and classifier i whose matching region meets the slice x[:nf] = t (a
+        conservative test: min over the free inputs of d_i^2 <= thr, with a 1e-3 margin), it
+        holds d_i^2 as an expanded quadratic form in the free inputs y = x[nf:], derived from
+        the identity affine_i (x - c_i) = w + affine_i[:, nf:] y, w = affine_i[:, :nf] (t - c_i,f)
+        - affine_i[:, nf:] c_i,y (no matrix inverse enters the form), and a bound on its
+        rounding error. predict_with_params(..., fixed=(index, group)) then matches exactly like
+        the direct formula. Valid until the conditions change (the weights may change).
+        """
+        values = np.ascontiguousarray(np.atleast_2d(values), dtype=np.float64)
+        n = self.n_in
+        if values.ndim != 2 or not 1 <= values.shape[1] < n:
+            raise ValueError(f"values must have shape (G, nf) with 1 <= nf < {n}, "
+                             f"got {values.shape}")
+        if not np.isfinite(values).all():
+            raise ValueError("values must be finite")
+        nf, G, na, thr = values.shape[1], values.shape[0], self.n_active, self._thr
+        A, c = self._affine[:na], self._centre[:na]
+        Af, Ay = A[:, :, :nf], A[:, :, nf:]
+        dt = values[:, None, :] - c[None, :, :nf]                       # (G, na, nf)
+        # Which slices meet which regions: min_y d^2 = dt^T (Sigma_ff)^-1 dt, Sigma = A^-1 A^-T.
+        # The slice at t of region i (Gaussian conditioning of Sigma): (y - y0)^T Sigma_y|f^-1
+        # (y - y0) <= thr - qmin, y0 = c_y + Sigma_yf Sigma_ff^-1 dt, Sigma_y|f = Sigma_yy -
+        # Sigma_yf Sigma_ff^-1 Sigma_fy; its box has half-widths sqrt((thr - qmin) diag
+        # Sigma_y|f). Both tests get margins (1e-3 relative and more, far beyond the rounding
+        # of the inverses when cond(Sigma) = cond(A)^2 <= 1e8); other classifiers are always kept.
+        ny = n - nf
+        s = self._stretch[:na]
+        well = s.max(axis=1) <= 1e4 * s.min(axis=1)   # cond(A) = max s / min s
+        Ainv = np.linalg.inv(np.where(well[:, None, None], A, np.eye(n)))
+        sig = Ainv @ np.transpose(Ainv, (0, 2, 1))
+        sff_inv = np.linalg.inv(sig[:, :nf, :nf])
+        qmin = np.einsum("gni,nij,gnj->gn", dt, sff_inv, dt)
+        keep = ~(qmin > thr * (1.0 + 1e-3) + 1e-9) | ~well[None, :]
+        gain = np.einsum("nyf,nfj->nyj", sig[:, nf:, :nf], sff_inv)      # (na, ny, nf)
+        y0 = c[None, :, nf:] + np.einsum("nyj,gnj->gny", gain, dt)      # (G, na, ny)
+        sig_yy = np.einsum("nyy->ny", sig[:, nf:, nf:])
+        cond_var = sig_yy - np.einsum("nyj,nyj->ny", gain, sig[:, nf:, :nf])
+        room = np.maximum(thr * (1.0 + 1e-3) + 1e-9 - qmin, 0.0)
+        half = (np.sqrt(room[:, :, None] * (np.maximum(cond_var, 0.0) + 1e-6 * sig_yy)[None])
+                * (1.0 + 1e-3) + 1e-6)
+        half = np.where(well[None, :, None], half, np.inf)
+        w = np.einsum("nkj,gnj->gnk", Af, dt) - np.einsum("nkj,nj->nk", Ay, c[:, nf:])[None]
+        H = np.einsum("nka,nkb->nab", Ay, Ay)                            # (na, ny, ny)
+        pairs = [(a, b) for a in range(ny) for b in range(a, ny)]
+        nc = len(pairs) + ny + 1
+        gi, ii = np.nonzero(keep)                                        # group-major, i ascending
+        coef = np.empty((gi.size, nc))
+        for k, (a, b) in enumerate(pairs):
+            coef[:, k] = H[ii, a, b] if a == b else 2.0 * H[ii, a, b]
+        wk = w[gi, ii]                                                   # (nnz, n)
+        coef[:, len(pairs):len(pairs) + ny] = 2.0 * np.einsum("eka,ek->ea", Ay[ii], wk)
+        ww = np.einsum("ek,ek->e", wk, wk)
+        coef[:, nc - 1] = ww
+        # Rounding band: the terms of the expanded form sum to at most 2 |w|^2 + 2 |Ay|_F^2 |y|^2
+        # and those of the direct formula to 2 |A|_F^2 (|t|^2 + |y|^2 + |c|^2).
+        fa = np.einsum("nkj,nkj->n", A, A)[ii]
+        fy = np.einsum("nkj,nkj->n", Ay, Ay)[ii]
+        cc = np.einsum("nj,nj->n", c, c)[ii]
+        tt = np.einsum("gj,gj->g", values, values)[gi]
+        band = np.empty((gi.size, 2))
+        band[:, 0] = _k.SLICE_RTOL * (2.0 * ww + 2.0 * fa * (tt + cc) + 1.0 + thr)
+        band[:, 1] = _k.SLICE_RTOL * (2.0 * fy + 2.0 * fa)
+        box = np.empty((gi.size, 2 * ny))
+        box[:, 0::2] = y0[gi, ii] - half[gi, ii]
+        box[:, 1::2] = y0[gi, ii] + half[gi, ii]
+        ptr = np.zeros(G + 1, dtype=np.int64)
+        np.cumsum(np.bincount(gi, minlength=G), out=ptr[1:])
+        return FixedInputIndex(values, ptr, ii.astype(np.int64), coef, band, box, na,
+                               c.copy(), A.copy())
 
     def distance2(self, X) -> np.ndarray:
         """d^2 (B, na) of every state of X (B, n) to every classifier (dense, direct formula)."""
