@@ -66,12 +66,14 @@ def main():
     base, g = min(bases), min(gs)
     lb, lb_eps = per_iteration("lceps", sets["B"][None])
     ls, ls_eps = per_iteration("lceps", sets["B"][None], weighting="share", reference_targets=L)
+    lp, lp_eps = per_iteration("lceps", sets["B"][None], weighting="protected", reference_targets=L)
     # a sweep's first 30 targets (on some the mean policy's episode matches nothing: 1 episode each)
     lt, lt_eps = per_iteration("lceps", T, iterations=30)
     rows = [("baseline: 9,494 episodes, one shared theta", base, len(targets), 1.0),
             ("GCEPS iteration over T (N + 1 thetas x 94)", g, g_eps, g / base),
             ("LCEPS iteration on B, binary", lb, lb_eps, lb / base),
             ("LCEPS iteration on B, share (+ 50 L episodes)", ls, ls_eps, ls / base),
+            ("LCEPS iteration on B, protected (+ 50 L episodes)", lp, lp_eps, lp / base),
             ("LCEPS iteration sweeping T, binary (30 iterations)", lt, lt_eps, lt / base)]
     print(_common.table([(name, f"{t:.3f}", f"{eps:.0f}", f"{eps / t:.0f}", f"{r:.2f}")
                          for name, t, eps, r in rows],
