@@ -128,13 +128,17 @@ def _point(store, xy, z: float = 0.0):
 class EpisodeBagWriter:
     """Streams one episode into a new rosbag2 MCAP folder.
 
-    Use as a context manager or call close(); abort() removes nothing and closes what was written.
+    Use as a context manager or call close().
     info: JSON-able dict (controller, policy_version, episode_id, target, anything else); params: the
     plant parameters, stored in the info message and in metadata.yaml.
+    flush_every: messages per chunk (each flush() closes the pending chunk and hands it to the OS).
+    fsync: also os.fsync at every flush (power-loss safety, ~2-10 ms each).  A flushed chunk survives a
+    kill of the process without it (the page cache does), so a live recorder passes False and syncs
+    once at the end with close(sync=True).
     """
 
     def __init__(self, path: str | os.PathLike, params: ArmParams, info: dict,
-                 flush_every: int = 50, compress: bool = True):
+                 flush_every: int = 50, compress: bool = True, fsync: bool = True):
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
@@ -154,6 +158,7 @@ class EpisodeBagWriter:
         self._conns = {topic: self._writer.add_connection(topic, msgtype, typestore=self._store)
                        for topic, msgtype in TOPICS.items()}
         self._flush_every = max(1, int(flush_every))
+        self.fsync = bool(fsync)
         self._since_flush = 0
         self._closed = False
         self.episode_id = int(info.get("episode_id", 0))
@@ -172,14 +177,21 @@ class EpisodeBagWriter:
         """Write already-serialised CDR bytes (a recorder's raw subscription)."""
         self._writer.write(self._conns[topic], int(t_ns), bytes(data))
 
+    @property
+    def pending(self) -> int:
+        """Messages written since the last flush (lost if the process is killed now)."""
+        return self._since_flush
+
     def flush(self) -> None:
-        """Close the pending chunk and push it to disk, so a kill loses nothing written before."""
+        """Close the pending chunk and hand it to the OS (bio.flush), so a kill of the process loses
+        nothing written before; with fsync=True also os.fsync it (survives a power loss)."""
         storage = getattr(self._writer, "storage", None)
         chunk = getattr(storage, "chunk", None)
         if chunk is not None and chunk.bio.tell() and hasattr(storage, "close_chunk"):
             storage.close_chunk()
             storage.bio.flush()
-            os.fsync(storage.bio.fileno())
+            if self.fsync:
+                os.fsync(storage.bio.fileno())
         self._since_flush = 0
 
     # -- messages --
@@ -229,10 +241,20 @@ class EpisodeBagWriter:
             outcome=str(summary.outcome))
         self._write("/arm/episode_result", t_ns, msg)
 
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            self._writer.close()
+    def close(self, sync: bool = False) -> None:
+        """Finish the bag (index, footer, metadata.yaml).  sync: then os.fsync its files and folder
+        once, the durability a writer with fsync=False gets at the end."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.close()
+        if sync:
+            for f in [*self.path.glob("*.mcap"), self.path / "metadata.yaml", self.path]:
+                fd = os.open(f, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
 
     def __enter__(self):
         return self

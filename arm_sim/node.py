@@ -6,6 +6,9 @@ Topics: publishes /arm/state (ArmState), /joint_states (sensor_msgs/JointState),
 Services: /arm/reset (ResetArm).
 Modes: realtime (a timer steps the plant at control_rate holding the latest command) and lockstep (each
 accepted command advances one control period and the new state is published: deterministic closed loops).
+Recording: every episode to its own bag (arm_sim.simulator.BagRecorder, on a thread of its own unless
+record_background is false); an episode's EpisodeResult is published after its last ArmState and once
+its bag is closed and complete, so a reader of result.bag_path sees the whole episode.
 Plant parameters are declared read-only with the prefix ``plant.``.
 """
 
@@ -41,6 +44,10 @@ class ArmSimNode(Node):
                                                                  "(the plant still integrates dt_control)"))
         d("record", True, ParameterDescriptor(description="record every episode to a bag"))
         d("bag_dir", "bags/sim", ParameterDescriptor(description="folder for episode bags"))
+        d("record_background", True, ParameterDescriptor(
+            description="write the bags on a thread of their own (serialising, flushing and closing off "
+                        "the control loop; an EpisodeResult is published once its bag is closed); "
+                        "false: on the control loop (for comparison and debugging)"))
         d("markers", True, ParameterDescriptor(description="publish RViz markers of the arm and target"))
         d("marker_every", 5, ParameterDescriptor(description="publish markers every N steps"))
         d("idle_rate", 10.0, ParameterDescriptor(description="state publication rate when no episode runs "
@@ -52,7 +59,9 @@ class ArmSimNode(Node):
             raise ValueError(f"mode must be realtime or lockstep, got {self.mode!r}")
         bag_dir = self.get_parameter("bag_dir").value if self.get_parameter("record").value else None
         self.sim = Simulator(self.params, bag_dir=Path(bag_dir) if bag_dir else None,
-                             clock=lambda: self.get_clock().now().nanoseconds)
+                             clock=lambda: self.get_clock().now().nanoseconds,
+                             background=bool(self.get_parameter("record_background").value),
+                             on_error=lambda message: self.get_logger().error(message))
         self.markers = bool(self.get_parameter("markers").value)
         self.marker_every = max(1, int(self.get_parameter("marker_every").value))
 
@@ -92,7 +101,7 @@ class ArmSimNode(Node):
             self.get_logger().warning(f"reset refused: {exc}")
             return response
         if pre is not None:
-            self.result_pub.publish(convert.result_msg(pre))
+            report.closed.add_done_callback(self._publish_result)
         self.latest = None
         if self.tick_timer is not None and self.sim.running:
             # The episode's clock starts now: the first tick comes one whole period after the step-0
@@ -139,8 +148,17 @@ class ArmSimNode(Node):
         report = self.sim.apply(u, controller, version)
         self._publish(report)
         if report.finished is not None:
-            self.result_pub.publish(convert.result_msg(report.finished))
+            # After the episode's last state, and once its bag is complete: at once when recording
+            # inline or not at all, else from the recorder's thread (rclpy's publish is thread-safe).
+            report.closed.add_done_callback(self._publish_result)
             self.latest = None
+
+    def _publish_result(self, closed) -> None:
+        """Publish the EpisodeResult of an episode whose bag is closed (closed: its done Future)."""
+        try:
+            self.result_pub.publish(convert.result_msg(closed.result()))
+        except Exception as exc:  # noqa: BLE001 - e.g. the context already shut down (Ctrl-C)
+            self.get_logger().warning(f"episode result not published: {type(exc).__name__}: {exc}")
 
     def _publish(self, report) -> ArmState:
         stamp = self.get_clock().now().to_msg()
@@ -187,8 +205,8 @@ class ArmSimNode(Node):
         return MarkerArray(markers=[arm, target])
 
     def shutdown(self):
-        """Close a running episode's bag (outcome 'aborted')."""
-        summary = self.sim.end_episode("aborted") if self.sim.running else None
+        """Close a running episode's bag (outcome 'aborted'), write out the recorder's queue, stop it."""
+        summary = self.sim.close()
         if summary is not None:
             self.get_logger().info(f"episode {summary.episode_id} aborted at shutdown; bag closed")
 

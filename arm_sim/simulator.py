@@ -3,13 +3,20 @@
 No ROS here: the node converts messages to the numpy values these methods take and back.  An episode
 starts at reset(target); every accepted command advances one control period (params.dt_control); the
 episode ends on the first entry into the goal set, at T_max, or when another reset pre-empts it.  Each
-episode is recorded to its own bag folder (arm_sim.bags) when a bag directory is set.
+episode is recorded to its own bag folder (arm_sim.bags) when a bag directory is set, by a BagRecorder:
+on a thread of its own by default, so serialising, flushing and closing bags stay off the control loop.
 """
 
 from __future__ import annotations
 
+import atexit
 import math
+import queue
+import sys
+import tempfile
+import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -21,15 +28,35 @@ from .params import ArmParams
 from .plant import PlantState, control_step, hand_position, hand_velocity, inverse_kinematics, reachable
 from .task import in_goal
 
+#: The GIL switch interval (s) a background recorder sets if lower than the current one: a thread waiting
+#: for the GIL gets it from a busy one only after this long.  CPython's default 5 ms let the writer delay
+#: a control step by 5 ms while it opens or closes a bag; 0.2 ms let the writer interrupt the step
+#: itself (apply +70 % at 100 Hz); 0.5-1 ms matched no recording (benchmarks/bench_recording.py).
+#: Process-wide; 0 leaves it alone.
+SWITCH_INTERVAL = 5e-4
+_warmed_up = threading.Event()     # the recorder's first-use costs have been paid in this process
+
 
 @dataclass
 class StepReport:
-    """What one step (or reset) produced: the new state and, if the episode ended, its summary."""
+    """What one step (or reset) produced: the new state and, if the episode ended, its summary.
+
+    closed: when this call ended an episode (apply's `finished`, the episode a reset pre-empted), a
+    Future resolved with that episode's summary once its bag is closed and complete (at once when not
+    recording); None otherwise.
+    """
 
     state: PlantState
     step: int
     in_goal: bool
     finished: Optional[bags.EpisodeSummary] = None
+    closed: Optional[Future] = None
+
+
+def _done(summary) -> Future:
+    fut = Future()
+    fut.set_result(summary)
+    return fut
 
 
 def validate_command(u, n: int = 6) -> tuple[Optional[np.ndarray], str]:
@@ -65,15 +92,196 @@ def validate_target(p: ArmParams, xy) -> tuple[Optional[np.ndarray], str]:
     return arr, ""
 
 
+
+class BagRecorder:
+    """Writes a Simulator's episode bags, in order, on a thread of its own (background=True) or inline.
+
+    Why a thread: rosbags serialises a message in ~50-300 us, a chunk flush costs ~0.2 ms (plus ~2-10
+    ms with fsync) and closing a bag ~25-35 ms (metadata.yaml through ruamel): on the control loop that
+    is jitter a 100 Hz loop cannot afford.  The hot path only puts small records (stamps and copies of
+    the arrays) on a SimpleQueue; the thread builds the messages, writes, flushes and closes.
+    Flushing: every flush_every messages (~7 steps) and, once the queue runs dry, flush_period s after
+    the first unflushed message at the latest, so a killed process loses little (a chunk costs the
+    thread ~0.1-0.2 ms; 60-message chunks would make bags ~20 % smaller but lose 3x more at a kill).
+    Chunks go to the OS without fsync (that survives a kill of the process); one fsync per bag at its
+    close.  The close costs ~25 ms (ruamel), so an EpisodeResult waits that long for its bag.
+    Errors (a full disk, ...) never reach the caller: they are counted in `errors`, the last kept in
+    `error` and passed to on_error(message); that episode's recording stops, the next one starts anew.
+    The thread shares the GIL with the control loop, so it lowers the switch interval (SWITCH_INTERVAL:
+    the loop then waits about that long for the GIL while the writer is busy, if the OS keeps the
+    writer on a CPU) and first writes a scratch bag (the first use of rosbags costs ~0.2-0.4 s:
+    typestore, generated serialisers, imports) rather than in the first episode.
+    """
+
+    def __init__(self, params: ArmParams, background: bool = True, flush_every: int = 20,
+                 flush_period: float = 0.05, fsync: bool = False,
+                 on_error: Optional[Callable[[str], None]] = None):
+        self.params = params
+        self.flush_every = flush_every
+        self.flush_period = flush_period
+        self.fsync = fsync
+        self.on_error = on_error
+        self.error = ""
+        self.errors = 0
+        self._writer: Optional[bags.EpisodeBagWriter] = None
+        self._path = None             # the bag being written (for error messages)
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = None
+        if background:
+            if 0 < SWITCH_INTERVAL < sys.getswitchinterval():
+                sys.setswitchinterval(SWITCH_INTERVAL)
+            self._thread = threading.Thread(target=self._run, name="bag-recorder", daemon=True)
+            self._thread.start()
+            atexit.register(self.close)   # a forgotten close() still writes out the queue at exit
+
+    @property
+    def background(self) -> bool:
+        return self._thread is not None
+
+    # ---- the hot path's side: records only ----
+    def open(self, path: Path, info: dict, t_ns: int) -> None:
+        self._put(("open", path, info, t_ns))
+
+    def state(self, t_ns: int, step: int, q, qd, a, goal: bool) -> None:
+        """One state; q, qd, a must not change afterwards (pass copies)."""
+        self._put(("state", t_ns, step, q, qd, a, goal))
+
+    def command(self, t_ns: int, step: int, u, controller: str, policy_version: int) -> None:
+        self._put(("command", t_ns, step, u, controller, policy_version))
+
+    def finish(self, t_ns: int, summary: bags.EpisodeSummary) -> Future:
+        """Record the result and close the bag; the Future resolves with summary once it is closed
+        (also when the recording failed: see `error`)."""
+        fut = Future()
+        self._put(("finish", t_ns, summary, fut))
+        return fut
+
+    def drain(self, timeout: Optional[float] = None) -> bool:
+        """Wait until every record put so far is written; False on timeout."""
+        done = threading.Event()
+        self._put(("mark", done))
+        return done.wait(timeout)
+
+    def close(self) -> None:
+        """Write out the queue, close a bag left open and stop the thread (later records: inline)."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+            atexit.unregister(self.close)
+        self._guard(self._close_writer)
+
+    def _put(self, rec: tuple) -> None:
+        if self._thread is not None:
+            self._queue.put(rec)
+        else:
+            self._handle(rec)
+
+    # ---- the writer's side ----
+    def _run(self) -> None:
+        self._warm_up()
+        due = None          # when the pending chunk must be flushed, if nothing else comes first
+        while True:
+            w = self._writer
+            if w is None or not w.pending:
+                due = None
+            elif due is None:
+                due = time.monotonic() + self.flush_period
+            try:
+                rec = self._queue.get(timeout=None if due is None else max(0.0, due - time.monotonic()))
+            except queue.Empty:
+                self._guard(w.flush)
+                continue
+            if rec is None:
+                return
+            self._handle(rec)
+
+    def _warm_up(self) -> None:
+        """Write and close a scratch bag once per process (see the class docstring)."""
+        if _warmed_up.is_set():
+            return
+        z2, z6 = np.zeros(2), np.zeros(6)
+        try:
+            with tempfile.TemporaryDirectory(prefix="arm_sim_warm_up_") as d:
+                w = bags.EpisodeBagWriter(Path(d) / "bag", self.params, {"target": [0.0, 0.0]}, fsync=False)
+                w.info(0)
+                w.state(0, 0, z2, z2, z6, z2, z2, False)
+                w.command(0, 0, z6, "")
+                w.result(0, bags.EpisodeSummary(z2, 0.0, 0.0, 0.0, False, 0, 0.0))
+                w.close()
+        except Exception:  # noqa: BLE001 - only an optimisation: real bags report their own errors
+            pass
+        _warmed_up.set()
+
+    def _handle(self, rec: tuple) -> None:
+        kind = rec[0]
+        if kind == "mark":
+            rec[1].set()
+            return
+        if kind == "open":
+            self._guard(self._close_writer)      # a bag left open (never finished): close it
+            self._guard(self._open, *rec[1:])
+        elif self._writer is not None:
+            self._guard(getattr(self, "_" + kind), *rec[1:])
+        if kind == "finish":
+            rec[3].set_result(rec[2])
+
+    def _guard(self, fn, *args) -> None:
+        """fn(*args); an error stops this episode's recording instead of propagating."""
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - any failure of the disk or the writer is reported
+            w, self._writer = self._writer, None
+            self.errors += 1
+            self.error = f"recording {self._path} failed: {type(exc).__name__}: {exc}"
+            try:
+                if w is not None:
+                    w.close()                    # what was written stays readable
+                if self.on_error is not None:
+                    self.on_error(self.error)
+            except Exception:  # noqa: BLE001 - best effort: the error above is the one to report
+                pass
+
+    def _open(self, path: Path, info: dict, t_ns: int) -> None:
+        self._path = path
+        self._writer = bags.EpisodeBagWriter(path, self.params, info, flush_every=self.flush_every,
+                                             fsync=self.fsync)
+        self._writer.info(t_ns)
+
+    def _state(self, t_ns, step, q, qd, a, goal) -> None:
+        p = self.params
+        self._writer.state(t_ns, step, q, qd, a, hand_position(p, q[None, :])[0],
+                           hand_velocity(p, q[None, :], qd[None, :])[0], goal)
+
+    def _command(self, t_ns, step, u, controller, policy_version) -> None:
+        self._writer.command(t_ns, step, u, controller, policy_version)
+
+    def _finish(self, t_ns, summary, fut) -> None:
+        self._writer.result(t_ns, summary)
+        self._close_writer()
+
+    def _close_writer(self) -> None:
+        w = self._writer
+        if w is not None:
+            w.close(sync=True)
+            self._writer = None
+
+
 class Simulator:
     """One simulated arm with episode bookkeeping and recording.
 
     clock: a function returning the time in ns for recorded stamps (default: wall clock).
     bag_dir: where episode bags go (None: no recording).
+    background: record on the BagRecorder's thread (the hot path only enqueues; call close() at the
+    end); False writes inline, as offline tools and tests may prefer.  fsync: fsync every flushed
+    chunk instead of once per bag at its close.  on_error(message): called (from the recorder's
+    thread) when recording fails; the loop goes on, see recorder.error.
     """
 
     def __init__(self, params: ArmParams, bag_dir: Optional[str | Path] = None,
-                 clock: Optional[Callable[[], int]] = None, bag_prefix: str = "sim"):
+                 clock: Optional[Callable[[], int]] = None, bag_prefix: str = "sim",
+                 background: bool = True, fsync: bool = False,
+                 on_error: Optional[Callable[[str], None]] = None):
         self.params = params
         self.bag_dir = Path(bag_dir) if bag_dir else None
         self.bag_prefix = bag_prefix
@@ -94,7 +302,9 @@ class Simulator:
         self.missed_deadlines = 0
         self.refused = 0
         self.last_refusal = ""
-        self._writer: Optional[bags.EpisodeBagWriter] = None
+        self.recorder = (BagRecorder(params, background=background, fsync=fsync, on_error=on_error)
+                         if self.bag_dir is not None else None)
+        self._recording = False       # the running episode has a bag
         self.bag_path = ""
 
     # ---- queries ----
@@ -136,7 +346,7 @@ class Simulator:
                 raise ValueError("start state must be two finite angles and two finite velocities")
             if np.any(q_arr < p.q_min_array) or np.any(q_arr > p.q_max_array):
                 raise ValueError("start angles outside the joint ranges")
-        pre = self.end_episode("preempted" if new_target is not None else "cancelled") if self.running else None
+        pre, closed = self._end("preempted" if new_target is not None else "cancelled")
         self.state = PlantState(q_arr[None, :].copy(), qd_arr[None, :].copy(), np.zeros((1, 6)))
         self.step = 0
         self.J = self.effort = 0.0
@@ -154,8 +364,9 @@ class Simulator:
             self.target = np.full(2, math.nan)
             self.running = False
             self.episode_id = 0
-        self._record_state()
-        return StepReport(self.state, self.step, self.in_goal()), pre
+        goal = self.in_goal()
+        self._record_state(goal)
+        return StepReport(self.state, self.step, goal, closed=closed), pre
 
     def apply(self, u, controller: str = "", policy_version: int = 0) -> StepReport:
         """Advance one control period under command u (6,), which must already be validated."""
@@ -165,11 +376,11 @@ class Simulator:
             if controller:
                 self.controller = self.controller or controller
             self.policy_version = int(policy_version) or self.policy_version
-            if self._writer is not None:
-                self._writer.command(self.clock(), self.step, u[0], controller or self.controller,
-                                     policy_version)
+            if self._recording:
+                self.recorder.command(self.clock(), self.step, u[0].copy(), controller or self.controller,
+                                      policy_version)
         self.state = control_step(p, self.state, u)
-        finished = None
+        finished = closed = None
         goal = False
         if self.running:
             e = float(u[0] @ u[0]) * p.dt_control
@@ -178,17 +389,22 @@ class Simulator:
             self.effort += e
             self.discount *= p.gamma
             self.step += 1
-            self._record_state()
+            self._record_state(goal)
             if goal:
-                finished = self.end_episode("reached")
+                finished, closed = self._end("reached")
             elif self.step >= p.max_steps:
-                finished = self.end_episode("timeout")
-        return StepReport(self.state, self.step, goal, finished)
+                finished, closed = self._end("timeout")
+        return StepReport(self.state, self.step, goal, finished, closed)
 
     def end_episode(self, outcome: str) -> Optional[bags.EpisodeSummary]:
-        """Finish the running episode (result recorded, bag closed); None if none runs."""
+        """Finish the running episode (its result recorded and its bag closed, in the background if
+        so recorded: recorder.drain() waits); None if none runs."""
+        return self._end(outcome)[0]
+
+    def _end(self, outcome: str) -> tuple[Optional[bags.EpisodeSummary], Optional[Future]]:
+        """end_episode's (summary, Future resolved with it once the bag is closed); (None, None)."""
         if not self.running:
-            return None
+            return None, None
         p = self.params
         reached = outcome == "reached"
         summary = bags.EpisodeSummary(
@@ -196,21 +412,22 @@ class Simulator:
             reached=reached, steps=self.step, final_distance=self.distance(), controller=self.controller,
             policy_version=self.policy_version, episode_id=self.episode_id,
             missed_deadlines=self.missed_deadlines, bag_path=self.bag_path, outcome=outcome)
-        if self._writer is not None:
-            self._writer.result(self.clock(), summary)
-            self._writer.close()
-            self._writer = None
+        closed = self.recorder.finish(self.clock(), summary) if self._recording else _done(summary)
+        self._recording = False
         self.running = False
-        return summary
+        return summary, closed
 
     def refuse(self, reason: str) -> None:
         self.refused += 1
         self.last_refusal = reason
 
-    def close(self) -> None:
-        """End a running episode as aborted and close its bag."""
-        if self.running:
-            self.end_episode("aborted")
+    def close(self) -> Optional[bags.EpisodeSummary]:
+        """End a running episode as aborted, write out what is queued, close the bag and stop the
+        recorder's thread; returns the aborted episode's summary (None if none ran)."""
+        summary = self.end_episode("aborted")
+        if self.recorder is not None:
+            self.recorder.close()
+        return summary
 
     # ---- recording ----
     def _open_bag(self) -> None:
@@ -220,15 +437,13 @@ class Simulator:
         name = bags.episode_dirname(f"{self.bag_prefix}_{time.strftime('%Y%m%d_%H%M%S')}",
                                     self.episode_id, self.target)
         path = self.bag_dir / name
-        self._writer = bags.EpisodeBagWriter(
-            path, self.params, {"controller": self.controller, "policy_version": self.policy_version,
-                                "episode_id": self.episode_id, "target": self.target.tolist(),
-                                "recorder": "arm_sim"}, flush_every=20)
-        self._writer.info(self.clock())
+        self.recorder.open(path, {"controller": self.controller, "policy_version": self.policy_version,
+                                  "episode_id": self.episode_id, "target": self.target.tolist(),
+                                  "recorder": "arm_sim"}, self.clock())
+        self._recording = True
         self.bag_path = str(path)
 
-    def _record_state(self) -> None:
-        if self._writer is None:
-            return
-        self._writer.state(self.clock(), self.step, self.state.q[0], self.state.qd[0], self.state.a[0],
-                           self.hand(), self.hand_velocity(), self.in_goal())
+    def _record_state(self, goal: bool) -> None:
+        if self._recording:
+            s = self.state
+            self.recorder.state(self.clock(), self.step, s.q[0].copy(), s.qd[0].copy(), s.a[0].copy(), goal)
