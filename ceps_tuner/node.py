@@ -211,6 +211,7 @@ class CEPSTunerNode(Node):
     def goal_callback(self, msg: PointStamped):
         target, reason = self.driver.check_target((msg.point.x, msg.point.y))
         if target is None:
+            self.get_logger().warning(f"/goal ({msg.point.x:.3f}, {msg.point.y:.3f}) not queued: {reason}")
             return
         self.queue.put(target)
         self.get_logger().info(f"/goal ({target[0]:.3f}, {target[1]:.3f}) queued for adaptation "

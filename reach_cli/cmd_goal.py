@@ -47,6 +47,8 @@ def run(args) -> int:
             client.wait(lambda: client._call(client.node.count_publishers, "/arm/episode_result") > 0, 10.0)
             n = len(client.results)
             matched, known, acked = client.publish_goal_to_all(target)
+            print(f"/goal published to {matched} subscriber(s) of {known} known"
+                  f"{', all acknowledged' if acked else ''}", flush=True)
             if matched < known or not acked:
                 print(f"warning: /goal matched {matched} of {known} subscribers"
                       f"{'' if acked else ', not all acknowledged'}", file=sys.stderr)
