@@ -78,8 +78,14 @@ class ReachServer:
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
         node.create_subscription(ArmState, "arm/state", self.state_callback, convert.STATE_QOS)
         node.create_subscription(EpisodeResult, "arm/episode_result", self.result_callback, convert.RELIABLE)
+        self.goal_relay = None
         if goal_topic:
             node.create_subscription(PointStamped, "goal", self.goal_callback, convert.RELIABLE)
+            # Every /goal this node drives, re-published as received (same stamp) on <node>/goal_accepted:
+            # a long-lived publisher that listeners such as the tuner matched long ago, whereas a
+            # short-lived /goal publisher (a `goal --topic` command) may reach some of them only.
+            self.goal_relay = node.create_publisher(PointStamped, f"{node.get_name()}/goal_accepted",
+                                                    convert.RELIABLE)
         self.action = None if not action else ActionServer(node, Reach, f"{node.get_name()}/reach",
                                    execute_callback=self.execute_callback,
                                    goal_callback=self.goal_request_callback,
@@ -114,6 +120,8 @@ class ReachServer:
             self.node.get_logger().warning(f"/goal ({msg.point.x:.3f}, {msg.point.y:.3f}) refused: {reason}")
             return
         self.node.get_logger().info(f"/goal ({target[0]:.3f}, {target[1]:.3f}) -> new episode")
+        if self.goal_relay is not None:
+            self.goal_relay.publish(msg)
         self.start_episode(target)
 
     def execute_callback(self, goal_handle):

@@ -12,6 +12,7 @@ policy, so a rejected candidate leaves it as it was.
 
 from __future__ import annotations
 
+import collections
 import math
 import queue
 import sys
@@ -80,8 +81,13 @@ class CEPSTunerNode(Node):
                                   command=self.check_command, version=lambda: self.adapter.version + 1,
                                   goal_topic=False, action=False)
         self.queue: "queue.Queue[np.ndarray]" = queue.Queue()
+        self._seen_goals: "collections.deque" = collections.deque(maxlen=64)
         if self.get_parameter("online").value:
+            # /goal itself, and the policy node's relay of each /goal it drives (same message): a goal
+            # arrives by whichever path delivers it first, once (see arm_sim.reach_server)
             self.create_subscription(PointStamped, "goal", self.goal_callback, convert.RELIABLE)
+            self.create_subscription(PointStamped, "xcsf_policy/goal_accepted", self.goal_callback,
+                                     convert.RELIABLE)
         self.busy = False
         self.policy_node_version = None
         self.action = ActionServer(self, Adapt, "ceps_tuner/adapt", execute_callback=self.execute_callback,
@@ -209,6 +215,10 @@ class CEPSTunerNode(Node):
 
     # ---- online mode ----
     def goal_callback(self, msg: PointStamped):
+        key = (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.point.x, msg.point.y)
+        if key in self._seen_goals:
+            return                     # the same goal by the other path
+        self._seen_goals.append(key)
         target, reason = self.driver.check_target((msg.point.x, msg.point.y))
         if target is None:
             self.get_logger().warning(f"/goal ({msg.point.x:.3f}, {msg.point.y:.3f}) not queued: {reason}")

@@ -124,6 +124,8 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
         assert sent.returncode == 0, sent.stderr + sent.stdout
         assert "warning" not in sent.stderr, sent.stderr
         assert wait_for_log(nodes[3], "queued for adaptation", 15), (sent.stdout, nodes[3].log()[-2000:])
+        time.sleep(1.0)
+        assert nodes[3].log().count("queued for adaptation") == 1     # /goal and its relay: queued once
         assert wait_for_log(nodes[3], "adapt (-0.300, 0.500)"), nodes[3].log()[-2000:]
         log = nodes[3].log().split("adapt (-0.300, 0.500)")[-1]
         assert "accepted as version" in log, log

@@ -2,6 +2,7 @@
 changes the commands and the version, bad goals and bad updates are refused, a newer goal pre-empts."""
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,8 +46,12 @@ def reached_target():
 
 
 def test_goal_topic_episode_is_reached_as_in_process(system):
+    from geometry_msgs.msg import PointStamped
     sim, pol, client = system
     target, J, _ = reached_target()
+    relayed = []
+    client.node.create_subscription(PointStamped, "xcsf_policy/goal_accepted", relayed.append, 10)
+    time.sleep(0.5)
     n = len(client.results)
     client.publish_goal(target)
     assert client.wait(lambda: len(client.results) > n, 20.0)
@@ -54,6 +59,9 @@ def test_goal_topic_episode_is_reached_as_in_process(system):
     assert r.controller == "policy" and r.reached
     assert r.cost == pytest.approx(J, abs=1e-9)
     assert bags.read_episodes(r.bag_path)[0].complete
+    # the goal the node drove is relayed as received (the tuner listens there too)
+    assert client.wait(lambda: relayed, 5.0)
+    assert (relayed[0].point.x, relayed[0].point.y) == (target[0], target[1])
 
 
 def test_reach_action_and_parameter_update_change_commands_and_version(system):
