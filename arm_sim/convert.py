@@ -3,7 +3,8 @@
 This module and node.py are the only arm_sim modules that import rclpy or message types.
 - declare_dataclass_parameters / dataclass_from_parameters: a frozen settings dataclass declared once as
   ROS parameters (descriptions, ranges, read-only flag) and read back, arrays flattened.
-- qos profiles: BEST_EFFORT depth 1 for high-rate state in realtime, RELIABLE for commands and goals.
+- qos profiles: RELIABLE depth 10 for states, commands and goals (a lockstep loop must lose no state),
+  LATCHED (transient local, depth 1) for the policy version.
 - run_node: the entry-point pattern (EventsExecutor driven by spin_once, clean shutdown).
 """
 
