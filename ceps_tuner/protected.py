@@ -73,21 +73,12 @@ class LocalSpace:
 def gram_matrices(policy, theta: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(G (na, n1, n1), states (na,)): sum over theta's episodes to targets of a_i^2 z_i z_i^T per
     classifier, and the number of states each classifier matched."""
-    from arm_sim import rollout
-
     model = policy.model
     na, n1 = model.n_active, model.n_in + 1
-    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
-    res = rollout(policy.params, policy.with_samples(np.asarray(theta, dtype=float)[None, :],
-                                                     np.zeros(len(targets), dtype=np.int64)),
-                  targets, record=True)
-    tr = res.trajectories
     fit, centre = np.asarray(model.fitness), np.asarray(model.centre)
     G = np.zeros((na, n1, n1))
     hits = np.zeros(na, dtype=np.int64)
-    for b in range(len(targets)):
-        k = int(res.steps[b])
-        x = policy.features(tr.q[b, :k + 1], tr.qd[b, :k + 1], np.broadcast_to(targets[b], (k + 1, 2)))
+    for x in policy.episode_inputs(theta, targets):
         match = model.match(x)
         fm = match * fit
         total = fm.sum(axis=1, keepdims=True)

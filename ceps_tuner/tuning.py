@@ -103,16 +103,9 @@ class PolicyEvaluator:
 
     def _match_counts(self, theta: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """(M, n_classifiers): states of theta's episode to each target that each classifier matched."""
-        res = rollout(self.params, self.policy.with_samples(theta[None, :], np.zeros(len(targets), dtype=np.int64)),
-                      targets, record=True)
         self.episodes += len(targets)
-        tr = res.trajectories
-        counts = np.zeros((len(targets), self.policy.n_classifiers))
-        for b in range(len(targets)):
-            k = int(res.steps[b])
-            x = self.policy.features(tr.q[b, :k + 1], tr.qd[b, :k + 1], np.broadcast_to(targets[b], (k + 1, 2)))
-            counts[b] = self.policy.model.match(x).sum(axis=0)
-        return counts
+        return np.array([self.policy.model.match(x).sum(axis=0)
+                         for x in self.policy.episode_inputs(theta, targets, self.params)], dtype=float)
 
     def matched(self, theta: np.ndarray, target: np.ndarray) -> np.ndarray:
         """LCEPS weights w (D,) of theta's episode to target (see WEIGHTINGS); for 'protected' a

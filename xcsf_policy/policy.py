@@ -180,6 +180,22 @@ class XCSFPolicy:
 
         return policy
 
+    def episode_inputs(self, theta: np.ndarray, targets: np.ndarray, params: Optional[ArmParams] = None) -> list:
+        """The inputs X (K_b + 1, 6) at every state of theta's closed-loop episode to each target b
+        (one recorded, batched rollout on the plant model, params or the policy's): what LCEPS
+        matches classifiers on."""
+        from arm_sim import rollout
+        targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+        res = rollout(params or self.params, self.with_samples(np.asarray(theta, dtype=float)[None, :],
+                                                     np.zeros(len(targets), dtype=np.int64)),
+                      targets, record=True)
+        tr = res.trajectories
+        out = []
+        for b in range(len(targets)):
+            k = int(res.steps[b])
+            out.append(self.features(tr.q[b, :k + 1], tr.qd[b, :k + 1], np.broadcast_to(targets[b], (k + 1, 2))))
+        return out
+
     # ---- parameters (CEPS) ----
     def get_param_vector(self) -> np.ndarray:
         return self.model.get_param_vector()
