@@ -41,7 +41,6 @@ class _Active:
     command: Callable
     controller: str
     goal_handle: object = None
-    started: float = 0.0
     last_step: int = -1
     cancelled: bool = False
     start: Optional[Callable] = None
@@ -172,8 +171,7 @@ class ReachServer:
         done = Future()
         pending = _Active(episode_id=-1, target=target, done=done, command=command or self._command,
                           controller=controller or self.controller, goal_handle=goal_handle,
-                          started=time.monotonic())
-        pending.start = start or self._start
+                          start=start or self._start)
         # Claim the episode before the reset answers, so this node's previous episode is known pre-empted.
         previous, self.active = self.active, pending
         if previous is not None and not previous.done.done():

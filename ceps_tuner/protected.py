@@ -36,7 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-__all__ = ["LocalSpace", "gram_matrices", "protected_space"]
+__all__ = ["LocalSpace", "gram_matrices", "protected_space", "PROTECTED_RATIO"]
+
+#: The default eigenvalue threshold: a kept direction changes the target's commands at least this many
+#: times more than an average reference episode's.
+PROTECTED_RATIO = 1000.0
 
 
 @dataclass
@@ -96,7 +100,7 @@ def gram_matrices(policy, theta: np.ndarray, targets: np.ndarray) -> tuple[np.nd
 
 
 def protected_space(policy, theta: np.ndarray, target: np.ndarray, reference_targets: np.ndarray,
-                    ratio: float = 1000.0) -> LocalSpace:
+                    ratio: float = PROTECTED_RATIO) -> LocalSpace:
     """The LocalSpace of theta's episode to target, protecting theta's episodes to reference_targets.
 
     ratio: a kept direction changes the command along the target's episode at least ratio times more

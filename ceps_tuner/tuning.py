@@ -18,7 +18,7 @@ import numpy as np
 from arm_sim import ArmParams, rollout
 
 from .cem import CEMSettings
-from .protected import protected_space
+from .protected import PROTECTED_RATIO, protected_space
 from .search import GCEPS, LCEPS, SearchResult, SearchSettings
 
 METHODS = ("lceps", "gceps", "lceps-active")
@@ -54,7 +54,7 @@ class PolicyEvaluator:
     def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
                  weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
                  goal_weight: float = 0.0, guard_targets: Optional[np.ndarray] = None,
-                 guard_weight: float = 0.0, protected_ratio: float = 1000.0):
+                 guard_weight: float = 0.0, protected_ratio: float = PROTECTED_RATIO):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
         if weighting in ("share", "exclusive", "protected") and reference_targets is None:
@@ -140,7 +140,7 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          reference_targets: Optional[np.ndarray] = None,
          goal_weight: float = 0.0, on_iteration: Optional[Callable] = None,
          guard_targets: Optional[np.ndarray] = None, guard_weight: float = 0.0,
-         protected_ratio: float = 1000.0) -> tuple[np.ndarray, SearchResult]:
+         protected_ratio: float = PROTECTED_RATIO) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.

@@ -402,6 +402,7 @@ def _fmt(d):
 
 
 def _report(r: dict) -> str:
+    from ceps_tuner.protected import PROTECTED_RATIO
     e1, e2, e3, t = r["experiment1"], r["experiment2"], r["experiment3"], r["timing"]
     s = r["settings"]
     lines = [f"# adaptive_reach reproduction ({r['profile']} profile, seed {r['seed']})", "",
@@ -443,7 +444,7 @@ def _report(r: dict) -> str:
               "against the L episodes; LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
               "episode and none of the L episodes, so every L episode stays exactly as it was; LCEPS-PROTECTED "
               "(ours) moves every matched classifier but only in the directions of its weights that the L "
-              f"episodes see {1000:g} times less than the target's (sigma2_0 {s.get('protected_sigma2_init', '-')}). Search cost "
+              f"episodes see {PROTECTED_RATIO:g} times less than the target's (sigma2_0 {s.get('protected_sigma2_init', '-')}). Search cost "
               f"J + {s['goal_weight']} x (closest approach to the goal set, m); every J reported is the task's.",
               "",
               "| method | target | J on target before -> after (NOPS) | reached | gap closed | J on L before -> "

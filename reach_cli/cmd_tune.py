@@ -9,6 +9,7 @@ import numpy as np
 
 
 def add_arguments(p) -> None:
+    from ceps_tuner.protected import PROTECTED_RATIO
     p.add_argument("--method", default="lceps", choices=["lceps", "gceps", "lceps-active"])
     p.add_argument("--policy", default="policies/pi0.npz", help="policy file to start from")
     p.add_argument("--targets", default="B", help="A, B, L, T or X,Y")
@@ -24,7 +25,7 @@ def add_arguments(p) -> None:
                    help="LCEPS classifier weights: binary (the paper), share or exclusive (ours: classifiers the L "
                         "movements use move less, or not at all), protected (ours: every matched classifier, "
                         "perturbed only in the directions the L movements do not see)")
-    p.add_argument("--protected-ratio", type=float, default=1000.0,
+    p.add_argument("--protected-ratio", type=float, default=PROTECTED_RATIO,
                    help="protected: a kept direction changes the target's commands this many times more "
                         "than an average L episode's")
     p.add_argument("--goal-weight", type=float, default=0.0,
