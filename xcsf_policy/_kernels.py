@@ -367,6 +367,17 @@ def _row_workspace(n, nq, na):
 
 
 @njit(cache=True, inline='always')
+def _fitness_norm(idx, cnt, fitness):
+    """(plain, norm) of a match set of cnt > 0: the prediction's divisor sum_i F_i, or (if every
+    matched fitness is 0) cnt with plain weights. Shared by both _weighted_prediction layouts."""
+    fsum = 0.0
+    for q in range(cnt):
+        fsum += fitness[idx[q]]
+    plain = not fsum > 0.0
+    return plain, (cnt if plain else fsum)
+
+
+@njit(cache=True, inline='always')
 def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
     """out (m,) = sum_i F_i W_i z_i / sum_i F_i over the cnt matched i; zeros if none.
 
@@ -380,10 +391,7 @@ def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
         out[k] = 0.0
     if cnt == 0:
         return
-    fsum = 0.0
-    for q in range(cnt):
-        fsum += fitness[idx[q]]
-    plain = not fsum > 0.0
+    plain, norm = _fitness_norm(idx, cnt, fitness)
     Ws = W[s]
     z[0] = 1.0
     for q in range(cnt):
@@ -397,7 +405,6 @@ def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
             for j in range(n1):
                 p += Ws[base + k * n1 + j] * z[j]
             out[k] += f * p
-    norm = cnt if plain else fsum
     for k in range(m):
         out[k] /= norm
 
@@ -416,10 +423,7 @@ def _weighted_prediction_c(x, idx, cnt, centre, Wc, s, fitness, out, z, p, dims)
         out[k] = 0.0
     if cnt == 0:
         return
-    fsum = 0.0
-    for q in range(cnt):
-        fsum += fitness[idx[q]]
-    plain = not fsum > 0.0
+    plain, norm = _fitness_norm(idx, cnt, fitness)
     z[0] = 1.0
     for q in range(cnt):
         i = idx[q]
@@ -435,7 +439,6 @@ def _weighted_prediction_c(x, idx, cnt, centre, Wc, s, fitness, out, z, p, dims)
                 p[k] += Wi[j * m + k] * zj
         for k in range(m):
             out[k] += f * p[k]
-    norm = cnt if plain else fsum
     for k in range(m):
         out[k] /= norm
 
