@@ -76,6 +76,20 @@ def wait_for(predicate, timeout=10.0, period=0.005):
     return predicate()
 
 
+def sigkill_when_ready(code: str) -> None:
+    """Run `python -c code` until it prints "ready", then SIGKILL it (a recorder killed mid-episode)."""
+    import signal
+    import subprocess
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 def make_sim(tmp_path, mode="lockstep", **extra):
     """An ArmSimNode recording under tmp_path/bags, idle states off unless extra says otherwise."""
     from rclpy.parameter import Parameter

@@ -1,12 +1,7 @@
 """Episode bags: round trips of every field, standard readers, cut recordings, repair, refusals."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +10,7 @@ from arm_sim import ArmParams, make_target_sets, rollout
 from arm_sim import bags, task
 
 P = ArmParams()
-ROOT = Path(__file__).resolve().parent.parent
+from conftest import ROOT, sigkill_when_ready
 
 
 @pytest.fixture(scope="module")
@@ -99,15 +94,7 @@ KILLED_WRITER = textwrap.dedent("""
 
 def test_sigkill_mid_episode_leaves_a_readable_and_repairable_bag(tmp_path):
     path = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER.format(root=str(ROOT), path=str(path))],
-                            stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    sigkill_when_ready(KILLED_WRITER.format(root=str(ROOT), path=str(path)))
     assert not (path / "metadata.yaml").exists()
     contents = bags.read_bag_file(path / "cut.mcap")
     assert contents.truncated

@@ -179,20 +179,8 @@ time.sleep(60)
 
 
 def test_a_killed_background_recorder_leaves_the_steps_it_was_given(tmp_path):
-    import os
-    import signal
-    import subprocess
-    import sys
-    root = Path(__file__).resolve().parent.parent
-    proc = subprocess.Popen([sys.executable, "-c", KILLED_SIM.format(root=str(root), path=str(tmp_path))],
-                            stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    from conftest import ROOT, sigkill_when_ready
+    sigkill_when_ready(KILLED_SIM.format(root=str(ROOT), path=str(tmp_path)))
     (folder,) = tmp_path.iterdir()
     assert not (folder / "metadata.yaml").exists()
     (e,) = bags.read_episodes(folder)
