@@ -8,9 +8,9 @@ import pytest
 
 from arm_sim import ArmParams, make_target_sets, rollout
 from arm_sim import bags, task
+from conftest import ROOT, sigkill_when_ready
 
 P = ArmParams()
-from conftest import ROOT, sigkill_when_ready
 
 
 @pytest.fixture(scope="module")
