@@ -87,6 +87,7 @@ def main():
                 cluster = distributed.LocalCluster(host="127.0.0.1", n_workers=workers, threads_per_worker=1,
                                                    processes=True, dashboard_address="127.0.0.1:0",
                                                    silence_logs=40)
+                cluster.wait_for_workers(workers, timeout=120)   # start-up counts every worker
                 start = time.perf_counter() - t0
                 kwargs = dict(scheduler=cluster.scheduler_address)
             try:

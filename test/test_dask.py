@@ -39,6 +39,7 @@ def close_clients_left_open():
 def cluster():
     with distributed.LocalCluster(host="127.0.0.1", n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address="127.0.0.1:0", silence_logs=40) as c:
+        c.wait_for_workers(2, timeout=120)    # both nannies start their worker, but not in step
         yield c
     close_clients_left_open()
 
@@ -57,10 +58,10 @@ def bag_dirs(path):
 
 def test_the_cluster_listens_on_loopback_only(cluster):
     assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
-    workers = cluster.scheduler_info["workers"]
+    workers = cluster.scheduler.workers      # the scheduler's own state (scheduler_info is a lagging copy)
     assert len(workers) == 2
     for address, w in workers.items():
-        assert address.startswith("tcp://127.0.0.1:") and w["nanny"].startswith("tcp://127.0.0.1:")
+        assert address.startswith("tcp://127.0.0.1:") and w.nanny.startswith("tcp://127.0.0.1:")
     procs = [psutil.Process()] + psutil.Process().children(recursive=True)
     listening = [(p.pid, c.laddr.ip, c.laddr.port) for p in procs for c in p.net_connections(kind="inet")
                  if c.status == psutil.CONN_LISTEN]
