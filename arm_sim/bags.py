@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from . import cdr
 from .interfaces import typestore
 from .params import JOINT_NAMES, ArmParams
 
@@ -43,6 +45,79 @@ TOPICS = {
 }
 #: Deterministic clock origin of offline episodes (ns): 2011-07-12, the GECCO 2011 paper's conference.
 OFFLINE_EPOCH_NS = 1_310_428_800 * 1_000_000_000
+
+
+# ---------------------------------------------------------------------------------------------------
+# metadata.yaml without ruamel
+# ---------------------------------------------------------------------------------------------------
+_PLAIN = re.compile(r"[A-Za-z_/][A-Za-z0-9_./-]*")
+_YAML_WORDS = {"true", "false", "yes", "no", "on", "off", "null", "y", "n", "~"}
+
+
+def _scalar(v) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    text = str(v)
+    if _PLAIN.fullmatch(text) and text.lower() not in _YAML_WORDS:
+        return text
+    return json.dumps(text)          # a JSON string is a YAML double-quoted scalar
+
+
+def _inline(v) -> str:
+    if isinstance(v, dict):
+        return "{}"
+    if isinstance(v, list):
+        return "[]"
+    return _scalar(v)
+
+
+def yaml_block(data, indent: int = 0) -> str:
+    """Block-style YAML of dicts, lists, strings, numbers, booleans and None (what rosbag2 metadata
+    holds): strings plain where YAML reads them back as the same string, else double-quoted."""
+    pad = " " * indent
+    out = []
+    if isinstance(data, dict) and data:
+        for k, v in data.items():
+            if isinstance(v, (dict, list)) and v:
+                out.append(f"{pad}{_scalar(k)}:\n{yaml_block(v, indent + 2)}")
+            else:
+                out.append(f"{pad}{_scalar(k)}: {_inline(v)}\n")
+    elif isinstance(data, list) and data:
+        for v in data:
+            if isinstance(v, (dict, list)) and v:
+                out.append(f"{pad}- {yaml_block(v, indent + 2)[indent + 2:]}")   # first line after the dash
+            else:
+                out.append(f"{pad}- {_inline(v)}\n")
+    else:
+        out.append(pad + _inline(data) + "\n")
+    return "".join(out)
+
+
+class _MetadataYAML:
+    """Stands in for ruamel's YAML(typ="safe") in rosbags' Writer, which dumps the QoS of every
+    connection when it is added and metadata.yaml twice when the bag closes: ~12 ms of pure Python per
+    episode bag (20-50 ms on a busy machine), on the recorder's thread, where it holds the GIL against
+    the control loop and delays each EpisodeResult.  yaml_block writes the same documents in ~0.1 ms
+    (test/test_bags.py parses both with ruamel and compares them)."""
+
+    def __init__(self, typ=None, pure=False):
+        self.default_flow_style = False
+
+    def dump(self, data, stream) -> None:
+        stream.write(yaml_block(data))
+
+
+def _rosbags_writer():
+    """rosbags' Writer class, its metadata dumped by yaml_block (installed once, on first use)."""
+    from rosbags.rosbag2 import Writer, writer as writer_module
+
+    if writer_module.YAML is not _MetadataYAML:
+        writer_module.YAML = _MetadataYAML
+    return Writer
 
 
 class BagError(ValueError):
@@ -112,15 +187,6 @@ class Episode:
 # ---------------------------------------------------------------------------------------------------
 # Writing
 # ---------------------------------------------------------------------------------------------------
-def _stamp(store, t_ns: int):
-    return store.types["builtin_interfaces/msg/Time"](sec=int(t_ns // 1_000_000_000),
-                                                      nanosec=int(t_ns % 1_000_000_000))
-
-
-def _header(store, t_ns: int, frame: str = "world"):
-    return store.types["std_msgs/msg/Header"](stamp=_stamp(store, t_ns), frame_id=frame)
-
-
 def _point(store, xy, z: float = 0.0):
     return store.types["geometry_msgs/msg/Point"](x=float(xy[0]), y=float(xy[1]), z=float(z))
 
@@ -139,9 +205,10 @@ class EpisodeBagWriter:
 
     def __init__(self, path: str | os.PathLike, params: ArmParams, info: dict,
                  flush_every: int = 50, compress: bool = True, fsync: bool = True):
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2 import StoragePlugin
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
+        Writer = _rosbags_writer()
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists already; bags are never overwritten")
@@ -167,15 +234,15 @@ class EpisodeBagWriter:
 
     # -- low level --
     def _write(self, topic: str, t_ns: int, msg) -> None:
-        data = self._store.serialize_cdr(msg, TOPICS[topic])
+        self._write_bytes(topic, t_ns, self._store.serialize_cdr(msg, TOPICS[topic]))
+
+    def _write_bytes(self, topic: str, t_ns: int, data: bytes) -> None:
+        """One message's CDR (states and commands: arm_sim.cdr, the same bytes as rosbags' serialiser
+        in a tenth of the time; the rest through rosbags)."""
         self._writer.write(self._conns[topic], int(t_ns), data)
         self._since_flush += 1
         if self._since_flush >= self._flush_every:
             self.flush()
-
-    def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
-        """Write already-serialised CDR bytes (a recorder's raw subscription)."""
-        self._writer.write(self._conns[topic], int(t_ns), bytes(data))
 
     @property
     def pending(self) -> int:
@@ -204,30 +271,15 @@ class EpisodeBagWriter:
 
     def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, in_goal: bool) -> None:
         """One ArmState (and the matching JointState)."""
-        st = self._store.types
-        msg = st["adaptive_reach/msg/ArmState"](
-            header=_header(self._store, t_ns), q=np.asarray(q, dtype=np.float64),
-            qd=np.asarray(qd, dtype=np.float64), activation=np.asarray(a, dtype=np.float64),
-            hand=_point(self._store, hand),
-            hand_velocity=st["geometry_msgs/msg/Vector3"](x=float(hand_velocity[0]),
-                                                          y=float(hand_velocity[1]), z=0.0),
-            target=_point(self._store, self.target), episode_id=self.episode_id, step=int(step),
-            in_goal=bool(in_goal))
-        self._write("/arm/state", t_ns, msg)
-        js = st["sensor_msgs/msg/JointState"](
-            header=_header(self._store, t_ns, ""), name=list(JOINT_NAMES),
-            position=np.asarray(q, dtype=np.float64), velocity=np.asarray(qd, dtype=np.float64),
-            effort=np.zeros(0, dtype=np.float64))
-        self._write("/joint_states", t_ns, js)
+        self._write_bytes("/arm/state", t_ns, cdr.encode_arm_state(
+            t_ns, q, qd, a, hand, hand_velocity, self.target, self.episode_id, step, in_goal))
+        self._write_bytes("/joint_states", t_ns, cdr.encode_joint_state(t_ns, JOINT_NAMES, q, qd))
 
     def command(self, t_ns: int, step: int, u, controller: str, policy_version: int = 0,
                 topic: str = "/arm/command") -> None:
         """One MuscleCommand as applied (or, with topic='/arm/label', a planner's label)."""
-        msg = self._store.types["adaptive_reach/msg/MuscleCommand"](
-            header=_header(self._store, t_ns), excitation=np.asarray(u, dtype=np.float64),
-            controller=str(controller), policy_version=int(policy_version),
-            episode_id=self.episode_id, step=int(step))
-        self._write(topic, t_ns, msg)
+        self._write_bytes(topic, t_ns, cdr.encode_muscle_command(
+            t_ns, u, str(controller), policy_version, self.episode_id, step, frame_id="world"))
 
     def result(self, t_ns: int, summary: EpisodeSummary) -> None:
         """The EpisodeResult; write it last."""
@@ -249,12 +301,16 @@ class EpisodeBagWriter:
         self._closed = True
         self._writer.close()
         if sync:
-            for f in [*self.path.glob("*.mcap"), self.path / "metadata.yaml", self.path]:
-                fd = os.open(f, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
+            self.sync()
+
+    def sync(self) -> None:
+        """os.fsync the closed bag's files and folder (survives a power loss from here)."""
+        for f in [*self.path.glob("*.mcap"), self.path / "metadata.yaml", self.path]:
+            fd = os.open(f, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
 
     def __enter__(self):
         return self
@@ -337,7 +393,7 @@ def _iter_records(fh):
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
-    reader = StreamReader(fh, record_size_limit=1 << 30)
+    reader = StreamReader(fh, record_size_limit=1 << 30, validate_crcs=True)   # a torn chunk is an error, not data
     it = reader.records
     while True:
         try:
@@ -521,9 +577,10 @@ def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None)
     path: the bag folder (or its .mcap).  out: where to write (default: replace path in place, the
     original .mcap kept as <name>.mcap.orig).  Returns the repaired folder.
     """
-    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2 import StoragePlugin
     from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
+    Writer = _rosbags_writer()
     path = Path(path)
     folder = path.parent if path.is_file() else path
     files = find_bag_files(path)

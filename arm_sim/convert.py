@@ -21,10 +21,12 @@ from geometry_msgs.msg import Point, Vector3
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
 from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
 
+from . import cdr
 from .bags import EpisodeSummary
 from .params import JOINT_NAMES
 
@@ -96,42 +98,39 @@ def point_xy(p: Point) -> np.ndarray:
     return np.array([p.x, p.y], dtype=float)
 
 
-def arm_state_msg(stamp, sim, report=None) -> ArmState:
-    """ArmState of a Simulator (arm_sim.simulator) now."""
+def arm_state_cdr(stamp_ns: int, sim, report=None) -> bytes:
+    """The CDR of the ArmState of a Simulator (arm_sim.simulator) now: what the node publishes."""
     s = sim.state
-    msg = ArmState()
-    msg.header.stamp = stamp
-    msg.header.frame_id = "world"
-    msg.q = s.q[0].astype(float)
-    msg.qd = s.qd[0].astype(float)
-    msg.activation = s.a[0].astype(float)
-    msg.hand = point(sim.hand())
-    hv = sim.hand_velocity()
-    msg.hand_velocity = Vector3(x=float(hv[0]), y=float(hv[1]), z=0.0)
-    tgt = sim.target if sim.running else (math.nan, math.nan)
-    msg.target = point(tgt)
-    msg.episode_id = int(sim.episode_id if sim.running else 0)
-    msg.step = int(sim.step)
-    msg.in_goal = bool(report.in_goal if report is not None else sim.in_goal())
-    return msg
+    running = sim.running
+    return cdr.encode_arm_state(stamp_ns, s.q[0], s.qd[0], s.a[0], sim.hand(), sim.hand_velocity(),
+                                sim.target if running else (math.nan, math.nan),
+                                sim.episode_id if running else 0, sim.step,
+                                report.in_goal if report is not None else sim.in_goal())
 
 
-def joint_state_msg(stamp, sim) -> JointState:
-    msg = JointState()
-    msg.header.stamp = stamp
-    msg.name = list(JOINT_NAMES)
-    msg.position = [float(v) for v in sim.state.q[0]]
-    msg.velocity = [float(v) for v in sim.state.qd[0]]
-    return msg
+def arm_state_msg(stamp_ns: int, sim, report=None) -> ArmState:
+    """The same ArmState as a typed message (the reset service's answer)."""
+    return deserialize_message(arm_state_cdr(stamp_ns, sim, report), ArmState)
+
+
+def joint_state_cdr(stamp_ns: int, sim) -> bytes:
+    return cdr.encode_joint_state(stamp_ns, JOINT_NAMES, sim.state.q[0], sim.state.qd[0])
 
 
 def state_arrays(msg: ArmState) -> dict:
-    """numpy views of an ArmState: q (2,), qd (2,), a (6,), hand (2,), hand_velocity (2,), target (2,)."""
+    """numpy views of a typed ArmState: q (2,), qd (2,), a (6,), hand (2,), hand_velocity (2,), target (2,)
+    (the hot path decodes the CDR instead: arm_sim.cdr.decode_arm_state gives the same dict)."""
     return {"q": np.asarray(msg.q, dtype=float), "qd": np.asarray(msg.qd, dtype=float),
             "a": np.asarray(msg.activation, dtype=float), "hand": point_xy(msg.hand),
             "hand_velocity": np.array([msg.hand_velocity.x, msg.hand_velocity.y]),
             "target": point_xy(msg.target), "step": int(msg.step), "episode_id": int(msg.episode_id),
             "in_goal": bool(msg.in_goal)}
+
+
+def command_cdr(stamp_ns: int, u, controller: str, policy_version: int = 0, episode_id: int = 0,
+                step: int = 0) -> bytes:
+    """The CDR of a MuscleCommand (what the controllers publish at every step)."""
+    return cdr.encode_muscle_command(stamp_ns, u, controller, policy_version, episode_id, step)
 
 
 def command_msg(stamp, u, controller: str, policy_version: int = 0, episode_id: int = 0,
@@ -179,6 +178,18 @@ def make_executor(kind: str = "events"):
     raise ValueError(f"unknown executor {kind!r} (events, single, multi)")
 
 
+#: rmw_fastrtps publishes from a writer thread of its own unless told otherwise: every message of the
+#: lockstep loop then waits for that thread to be scheduled.  SYNCHRONOUS sends it from publish() itself
+#: (lockstep +25 % steps/s, answer p99 halved: benchmarks/bench_ros_loop.py).  A value the user set wins.
+PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
+
+
+def prefer_synchronous_publication() -> None:
+    """Make this process's Fast DDS publishers synchronous unless the environment says otherwise
+    (call before rclpy.init)."""
+    os.environ.setdefault(PUBLICATION_MODE_ENV, "SYNCHRONOUS")
+
+
 EXECUTOR_ENV = "ADAPTIVE_REACH_EXECUTOR"
 EXECUTORS = ("events", "single", "multi")
 
@@ -193,6 +204,7 @@ def run_node(node_factory, args: Optional[list] = None, executor: Optional[str] 
     kind = executor or os.environ.get(EXECUTOR_ENV, "").strip() or None
     if kind is not None and kind not in EXECUTORS:
         raise ValueError(f"{EXECUTOR_ENV}={kind!r}: unknown executor (one of {', '.join(EXECUTORS)})")
+    prefer_synchronous_publication()
     rclpy.init(args=args)
     node = None
     try:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 from rclpy.node import Node
@@ -26,7 +27,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
 from adaptive_reach.srv import ResetArm
 
-from . import convert
+from . import cdr, convert
 from .params import ArmParams
 from .plant import elbow_position
 from .simulator import Simulator, validate_command
@@ -70,7 +71,9 @@ class ArmSimNode(Node):
         self.result_pub = self.create_publisher(EpisodeResult, "arm/episode_result", convert.RELIABLE)
         self.refused_pub = self.create_publisher(String, "arm/refused", convert.RELIABLE)
         self.marker_pub = self.create_publisher(MarkerArray, "arm/markers", 1) if self.markers else None
-        self.create_subscription(MuscleCommand, "arm/command", self.command_callback, convert.RELIABLE)
+        # The hot path takes and publishes raw CDR (arm_sim.cdr): ~0.15 ms less per control step
+        self.create_subscription(MuscleCommand, "arm/command", self.command_callback, convert.RELIABLE,
+                                 raw=True)
         self.create_service(ResetArm, "arm/reset", self.reset_callback)
 
         self.latest = None            # realtime: (u, controller, version, fresh)
@@ -112,10 +115,14 @@ class ArmSimNode(Node):
         response.message = (f"episode {self.sim.episode_id} towards ({target[0]:.3f}, {target[1]:.3f})"
                             if self.sim.running else "reset, no episode")
         response.episode_id = int(self.sim.episode_id)
-        response.state = self._publish(report)
+        response.state = self._publish(report, typed=True)
         return response
 
-    def command_callback(self, msg: MuscleCommand):
+    def command_callback(self, data: bytes):
+        try:
+            msg = cdr.decode_muscle_command(data)
+        except cdr.CdrError as exc:
+            return self._refuse(f"malformed MuscleCommand: {exc}")
         u, reason = validate_command(msg.excitation)
         if u is None:
             return self._refuse(reason)
@@ -160,19 +167,21 @@ class ArmSimNode(Node):
         except Exception as exc:  # noqa: BLE001 - e.g. the context already shut down (Ctrl-C)
             self.get_logger().warning(f"episode result not published: {type(exc).__name__}: {exc}")
 
-    def _publish(self, report) -> ArmState:
-        stamp = self.get_clock().now().to_msg()
-        msg = convert.arm_state_msg(stamp, self.sim, report)
-        self.state_pub.publish(msg)
+    def _publish(self, report, typed: bool = False) -> Optional[ArmState]:
+        """Publish the state now (and, to whoever listens, JointState and markers); typed: also return
+        it as an ArmState message."""
+        now = self.get_clock().now()
+        stamp_ns = now.nanoseconds
+        self.state_pub.publish(convert.arm_state_cdr(stamp_ns, self.sim, report))
         # JointState and markers are for viewers (RViz, Foxglove, a recorder); the episode bags record
-        # JointState themselves.  Built and sent only when someone listens: ~110 us of a ~450 us step.
+        # JointState themselves.  Sent only when someone listens.
         if self.joint_pub.get_subscription_count():
-            self.joint_pub.publish(convert.joint_state_msg(stamp, self.sim))
+            self.joint_pub.publish(convert.joint_state_cdr(stamp_ns, self.sim))
         if self.marker_pub is not None and (report is None or self.sim.step % self.marker_every == 0
                                             or report.finished is not None) \
                 and self.marker_pub.get_subscription_count():
-            self.marker_pub.publish(self._markers(stamp))
-        return msg
+            self.marker_pub.publish(self._markers(now.to_msg()))
+        return convert.arm_state_msg(stamp_ns, self.sim, report) if typed else None
 
     def _refuse(self, reason: str):
         self.sim.refuse(reason)

@@ -24,7 +24,7 @@ from adaptive_reach.action import Reach
 from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
 from adaptive_reach.srv import ResetArm
 
-from . import convert
+from . import cdr, convert
 from .simulator import validate_target
 
 
@@ -75,7 +75,8 @@ class ReachServer:
         self.last_result_episode = -1
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
-        node.create_subscription(ArmState, "arm/state", self.state_callback, convert.STATE_QOS)
+        # states in and commands out as raw CDR (arm_sim.cdr): the control loop's hot path
+        node.create_subscription(ArmState, "arm/state", self.state_callback, convert.STATE_QOS, raw=True)
         node.create_subscription(EpisodeResult, "arm/episode_result", self.result_callback, convert.RELIABLE)
         self.goal_relay = None
         if goal_topic:
@@ -219,15 +220,21 @@ class ReachServer:
         if self.active is not pending:
             return _finish(pending, None, "preempted by a newer goal")
         pending.episode_id = int(resp.episode_id)
-        self._send(resp.state)
+        self._send(convert.state_arrays(resp.state))
 
-    def state_callback(self, msg: ArmState):
-        self.last_state_episode = int(msg.episode_id)
-        act = self.active
-        if act is None or act.episode_id < 0 or msg.episode_id != act.episode_id:
+    def state_callback(self, data: bytes):
+        try:
+            state = cdr.decode_arm_state(data)
+        except cdr.CdrError as exc:
+            self.node.get_logger().error(f"malformed /arm/state ignored: {exc}", throttle_duration_sec=1.0)
             return
+        self.last_state_episode = state["episode_id"]
+        act = self.active
+        if act is None or act.episode_id < 0 or state["episode_id"] != act.episode_id:
+            return
+        step = state["step"]
         limit = float(act.goal_handle.request.time_limit) if act.goal_handle is not None else 0.0
-        over_time = limit > 0.0 and msg.step * self.params.dt_control >= limit - 1e-12
+        over_time = limit > 0.0 and step * self.params.dt_control >= limit - 1e-12
         if act.goal_handle is not None and (act.goal_handle.is_cancel_requested or over_time) \
                 and not act.cancelled:
             act.cancelled = True
@@ -239,25 +246,25 @@ class ReachServer:
             return
         if act.cancelled:
             return
-        self._send(msg)
+        self._send(state)
 
-    def _send(self, msg: ArmState):
+    def _send(self, state: dict):
+        """Answer one state (the dict of convert.state_arrays / cdr.decode_arm_state)."""
         act = self.active
-        if act is None or msg.step <= act.last_step:
+        step = state["step"]
+        if act is None or step <= act.last_step:
             return
-        act.last_step = msg.step
-        state = convert.state_arrays(msg)
+        act.last_step = step
         u = np.clip(np.asarray(act.command(state), dtype=float), 0.0, 1.0)
-        self.command_pub.publish(convert.command_msg(self.node.get_clock().now().to_msg(), u,
-                                                     act.controller, self._version(), act.episode_id,
-                                                     msg.step))
+        self.command_pub.publish(convert.command_cdr(self.node.get_clock().now().nanoseconds, u,
+                                                     act.controller, self._version(), act.episode_id, step))
         now = time.monotonic()
-        if act.goal_handle is not None and (msg.step == 0 or now - act.last_feedback >= FEEDBACK_PERIOD):
+        if act.goal_handle is not None and (step == 0 or now - act.last_feedback >= FEEDBACK_PERIOD):
             act.last_feedback = now
             fb = Reach.Feedback()
             fb.distance = float(np.linalg.norm(state["hand"] - act.target))
-            fb.elapsed = float(msg.step * self.params.dt_control)
-            fb.step = int(msg.step)
+            fb.elapsed = float(step * self.params.dt_control)
+            fb.step = int(step)
             fb.policy_version = int(self._version())
             act.goal_handle.publish_feedback(fb)
 

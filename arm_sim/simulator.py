@@ -96,15 +96,17 @@ def validate_target(p: ArmParams, xy) -> tuple[Optional[np.ndarray], str]:
 class BagRecorder:
     """Writes a Simulator's episode bags, in order, on a thread of its own (background=True) or inline.
 
-    Why a thread: rosbags serialises a message in ~50-300 us, a chunk flush costs ~0.2 ms (plus ~2-10
-    ms with fsync) and closing a bag ~25-35 ms (metadata.yaml through ruamel): on the control loop that
-    is jitter a 100 Hz loop cannot afford.  The hot path only puts small records (stamps and copies of
-    the arrays) on a SimpleQueue; the thread builds the messages, writes, flushes and closes.
+    Why a thread: writing a chunk costs ~0.1-0.2 ms (zstd), an fsync 0.5-10 ms, opening a bag ~2 ms and
+    closing it ~1 ms (index, footer, metadata.yaml: bags.yaml_block; ruamel took 12-50 ms): on the
+    control loop that is jitter a 100 Hz loop cannot afford.  The hot path only puts small records
+    (stamps and copies of the arrays) on a SimpleQueue; the thread encodes them (arm_sim.cdr, ~10 us a
+    step), writes, flushes and closes.
     Flushing: every flush_every messages (~7 steps) and, once the queue runs dry, flush_period s after
-    the first unflushed message at the latest, so a killed process loses little (a chunk costs the
-    thread ~0.1-0.2 ms; 60-message chunks would make bags ~20 % smaller but lose 3x more at a kill).
-    Chunks go to the OS without fsync (that survives a kill of the process); one fsync per bag at its
-    close.  The close costs ~25 ms (ruamel), so an EpisodeResult waits that long for its bag.
+    the first unflushed message at the latest, so a killed process loses little (60-message chunks
+    would make bags ~20 % smaller but lose 3x more at a kill).
+    Chunks go to the OS without fsync (that survives a kill of the process); one fsync per bag once it
+    is closed.  An episode's Future resolves when its bag is closed, complete and readable, before that
+    fsync, so an EpisodeResult waits ~1 ms for its bag, not for the disk.
     Errors (a full disk, ...) never reach the caller: they are counted in `errors`, the last kept in
     `error` and passed to on_error(message); that episode's recording stops, the next one starts anew.
     The thread shares the GIL with the control loop, so it lowers the switch interval (SWITCH_INTERVAL:
@@ -124,6 +126,7 @@ class BagRecorder:
         self.error = ""
         self.errors = 0
         self._writer: Optional[bags.EpisodeBagWriter] = None
+        self._closed_unsynced: Optional[bags.EpisodeBagWriter] = None   # finished, fsync to come
         self._path = None             # the bag being written (for error messages)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = None
@@ -142,9 +145,9 @@ class BagRecorder:
     def open(self, path: Path, info: dict, t_ns: int) -> None:
         self._put(("open", path, info, t_ns))
 
-    def state(self, t_ns: int, step: int, q, qd, a, goal: bool) -> None:
-        """One state; q, qd, a must not change afterwards (pass copies)."""
-        self._put(("state", t_ns, step, q, qd, a, goal))
+    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, goal: bool) -> None:
+        """One state; the arrays must not change afterwards (pass copies)."""
+        self._put(("state", t_ns, step, q, qd, a, hand, hand_velocity, goal))
 
     def command(self, t_ns: int, step: int, u, controller: str, policy_version: int) -> None:
         self._put(("command", t_ns, step, u, controller, policy_version))
@@ -224,7 +227,10 @@ class BagRecorder:
         elif self._writer is not None:
             self._guard(getattr(self, "_" + kind), *rec[1:])
         if kind == "finish":
-            rec[3].set_result(rec[2])
+            rec[3].set_result(rec[2])            # complete and readable: the EpisodeResult may go out
+            w, self._closed_unsynced = self._closed_unsynced, None
+            if w is not None:
+                self._guard(w.sync)              # durable (fsync: 0.5-10 ms, off the result's path)
 
     def _guard(self, fn, *args) -> None:
         """fn(*args); an error stops this episode's recording instead of propagating."""
@@ -248,17 +254,17 @@ class BagRecorder:
                                              fsync=self.fsync)
         self._writer.info(t_ns)
 
-    def _state(self, t_ns, step, q, qd, a, goal) -> None:
-        p = self.params
-        self._writer.state(t_ns, step, q, qd, a, hand_position(p, q[None, :])[0],
-                           hand_velocity(p, q[None, :], qd[None, :])[0], goal)
+    def _state(self, t_ns, step, q, qd, a, hand, hv, goal) -> None:
+        self._writer.state(t_ns, step, q, qd, a, hand, hv, goal)
 
     def _command(self, t_ns, step, u, controller, policy_version) -> None:
         self._writer.command(t_ns, step, u, controller, policy_version)
 
     def _finish(self, t_ns, summary, fut) -> None:
         self._writer.result(t_ns, summary)
-        self._close_writer()
+        w, self._writer = self._writer, None
+        w.close()
+        self._closed_unsynced = w
 
     def _close_writer(self) -> None:
         w = self._writer
@@ -288,7 +294,7 @@ class Simulator:
         self.clock = clock or time.time_ns
         q0 = inverse_kinematics(params, np.asarray(params.start_xy, dtype=float)[None, :])
         self.default_q = q0[0]
-        self.state = PlantState(q0.copy(), np.zeros((1, 2)), np.zeros((1, 6)))
+        self._set_state(PlantState(q0.copy(), np.zeros((1, 2)), np.zeros((1, 6))))
         self.episode_id = 0
         self._next_id = 1
         self.target = np.full(2, math.nan)
@@ -309,10 +315,16 @@ class Simulator:
 
     # ---- queries ----
     def hand(self) -> np.ndarray:
-        return hand_position(self.params, self.state.q)[0]
+        """Hand position (2,) now (computed once per state: the node publishes it, the bag records it)."""
+        return self._hand
 
     def hand_velocity(self) -> np.ndarray:
-        return hand_velocity(self.params, self.state.q, self.state.qd)[0]
+        return self._hand_velocity
+
+    def _set_state(self, state: PlantState) -> None:
+        self.state = state
+        self._hand = hand_position(self.params, state.q)[0]
+        self._hand_velocity = hand_velocity(self.params, state.q, state.qd)[0]
 
     def in_goal(self) -> bool:
         if not self.running:
@@ -347,7 +359,7 @@ class Simulator:
             if np.any(q_arr < p.q_min_array) or np.any(q_arr > p.q_max_array):
                 raise ValueError("start angles outside the joint ranges")
         pre, closed = self._end("preempted" if new_target is not None else "cancelled")
-        self.state = PlantState(q_arr[None, :].copy(), qd_arr[None, :].copy(), np.zeros((1, 6)))
+        self._set_state(PlantState(q_arr[None, :].copy(), qd_arr[None, :].copy(), np.zeros((1, 6))))
         self.step = 0
         self.J = self.effort = 0.0
         self.discount = 1.0
@@ -379,7 +391,7 @@ class Simulator:
             if self._recording:
                 self.recorder.command(self.clock(), self.step, u[0].copy(), controller or self.controller,
                                       policy_version)
-        self.state = control_step(p, self.state, u)
+        self._set_state(control_step(p, self.state, u))
         finished = closed = None
         goal = False
         if self.running:
@@ -446,4 +458,5 @@ class Simulator:
     def _record_state(self, goal: bool) -> None:
         if self._recording:
             s = self.state
-            self.recorder.state(self.clock(), self.step, s.q[0].copy(), s.qd[0].copy(), s.a[0].copy(), goal)
+            self.recorder.state(self.clock(), self.step, s.q[0].copy(), s.qd[0].copy(), s.a[0].copy(),
+                                self._hand, self._hand_velocity, goal)

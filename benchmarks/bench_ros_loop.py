@@ -24,9 +24,12 @@ Goals (issue 8): 100 Hz with p99 jitter <= 1 ms and no missed deadline over a mi
 >= 1,000 steps/s with the policy.  Not pinned: the nodes need both cores; the load is printed.
 500 Hz runs set plant.substeps 1 (dt_control 2 ms = the period), so simulated time keeps wall time.
 --priority fifo|nice raises the nodes' scheduling (root) to show what the code does on a loaded machine.
+--unobserved adds lockstep runs whose probe takes the results only (every state and command then goes
+to one reader, not two); --async-baseline one with rmw_fastrtps' asynchronous publication (its default;
+arm_sim.convert.run_node makes the nodes synchronous).
 Run: python benchmarks/bench_ros_loop.py [--quick] [--duration S] [--duration-500 S] [--lockstep S]
      [--executors events,single,events:single] [--priority normal|nice|fifo] [--no-record]
-     [--only rt100,rt500,lockstep,nops] [--no-nops]
+     [--only rt100,rt500,lockstep,nops] [--no-nops] [--unobserved] [--async-baseline]
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ os.environ.update(loopback_env(domain=DOMAIN))     # before rclpy loads: DDS sta
 POLICY = ROOT / "policies" / "pi_dagger.npz"
 TARGET_ROWS = (1, 2, 6, 7)      # L targets pi_dagger reaches at 10 ms and at 2 ms control periods
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+PUBLICATION_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"   # the nodes default it to SYNCHRONOUS (arm_sim.convert)
 STALL_S = 5.0                   # a goal with no answer, state or result for this long is given up
 
 
@@ -157,7 +161,7 @@ def others_busy(exclude: set) -> list[str]:
 class Probe:
     """A node in this process; all of its work runs in one executor thread (no cross-thread races)."""
 
-    def __init__(self, server: str, targets: np.ndarray):
+    def __init__(self, server: str, targets: np.ndarray, observe: bool = True):
         import rclpy
         from rclpy.action import ActionClient
         from rclpy.experimental import EventsExecutor
@@ -182,8 +186,9 @@ class Probe:
         self.driving = False
         self.busy = False
         deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-        self.node.create_subscription(ArmState, "arm/state", self._state, deep)
-        self.node.create_subscription(MuscleCommand, "arm/command", self._command, deep)
+        if observe:     # else results only: the loop's messages then go to the two nodes alone
+            self.node.create_subscription(ArmState, "arm/state", self._state, deep)
+            self.node.create_subscription(MuscleCommand, "arm/command", self._command, deep)
         self.node.create_subscription(EpisodeResult, "arm/episode_result", self._result, convert.RELIABLE)
         self.client = ActionClient(self.node, Reach, f"{server}/reach")
         self.node.create_timer(0.05, self._kick)
@@ -332,6 +337,26 @@ def analyse(name, probe, t0_ns, t1_ns, window, cpu, machine, load) -> Outcome:
     return out
 
 
+def analyse_unobserved(name, probe, t0_ns, t1_ns, window, cpu, machine, load) -> Outcome:
+    """A run whose probe took only the results: episodes whose goal was accepted in [t0, t1); the time
+    in an episode counted from the goal's acceptance here to its EpisodeResult's arrival here (so it
+    includes the /arm/reset round trip: an upper bound)."""
+    accepted = [t for what, t in probe.marks if what == "accepted"]
+    steps, covered, reached, missed, n = 0, 0.0, 0, 0, 0
+    for arrival, r in probe.results:
+        start = max((t for t in accepted if t < arrival), default=None)
+        if start is None or not t0_ns <= start < t1_ns:
+            continue
+        n += 1
+        steps += int(r.steps)
+        reached += bool(r.reached)
+        missed += int(r.missed_deadlines)
+        covered += (arrival - start) * 1e-9
+    empty = np.zeros(0)
+    return Outcome(name, window, n, reached, steps, covered, empty, empty, empty, empty, missed, 0, cpu,
+                   machine, load, probe.rejected)
+
+
 def turnaround(probe, states, keep) -> dict:
     """ms from one episode's last state to the next episode's step-0 state: the whole gap (median, mean,
     max) and its parts (medians): the simulator's EpisodeResult, the Reach result at this client, and
@@ -358,11 +383,13 @@ def turnaround(probe, states, keep) -> dict:
 
 def run_loop(name: str, mode: str, controller: str, executor: str, seconds: float, rate: float = 100.0,
              substeps: int = 5, record: bool = True, episodes: int = 0, log_root: Path = None,
-             targets: np.ndarray = None, priority: str = "normal") -> Outcome:
-    """Start the simulator and a controller node, drive episodes for `seconds` (or `episodes`), stop."""
+             targets: np.ndarray = None, priority: str = "normal", observe: bool = True,
+             extra_env: dict = None) -> Outcome:
+    """Start the simulator and a controller node, drive episodes for `seconds` (or `episodes`), stop.
+    observe=False: the probe takes only the results (analyse_unobserved); extra_env: for both nodes."""
     import rclpy
     sim_ex, ctl_ex = executor.split(":") if ":" in executor else (executor, executor)
-    env = loopback_env(domain=DOMAIN)
+    env = {**loopback_env(domain=DOMAIN), **(extra_env or {})}
     sim_env = {**env, "ADAPTIVE_REACH_EXECUTOR": sim_ex}
     ctl_env = {**env, "ADAPTIVE_REACH_EXECUTOR": ctl_ex}
     bag_dir = Path(tempfile.mkdtemp(prefix="bench_ros_loop_bags_"))
@@ -377,7 +404,7 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
     nodes = [NodeProcess("arm_sim", sim_params, env=sim_env, log_dir=log_dir),
              NodeProcess(ctl_name, ctl_params, env=ctl_env, log_dir=log_dir)]
     rclpy.init()
-    probe = Probe(server, targets)
+    probe = Probe(server, targets, observe=observe)
     try:
         if not wait_until(lambda: probe.client.server_is_ready() or not all(n.alive() for n in nodes), 60.0) \
                 or not all(n.alive() for n in nodes):
@@ -413,7 +440,8 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
         cpu = {n.name: (session_cpu(n.pid) - cpu0[n.name]) / window * 100 for n in nodes}
         cpu["bench (probe)"] = (self_cpu() - cpu0["bench (probe)"]) / window * 100
         machine = (busy1 - busy0) / max(1.0, total1 - total0) * 100
-        out = analyse(name, probe, t0_ns, t1_ns, window, cpu, machine, loadavg())
+        out = (analyse if observe else analyse_unobserved)(name, probe, t0_ns, t1_ns, window, cpu, machine,
+                                                           loadavg())
         out.steal = (steal1 - steal0) / max(1.0, total1 - total0) * 100
         out.stalls = probe.stalls
         if not all(n.alive() for n in nodes):
@@ -460,7 +488,7 @@ def lockstep_rows(outs):
         whole = o.steps / o.window
         inside = o.steps / o.in_episode if o.in_episode > 0 else math.nan
         rows.append([o.name, f"{o.window:.1f} s / {o.episodes} ({o.reached} reached)", o.steps,
-                     f"{whole:,.0f}", f"{inside:,.0f}", stats_us(o.answer_us),
+                     f"{whole:,.0f}", f"{inside:,.0f}", stats_us(o.answer_us) if o.answer_us.size else "-",
                      f"{np.median(o.first_answer_ms):.0f}" if o.first_answer_ms.size else "-",
                      f"{o.cpu['arm_sim']:.1f} / {o.cpu[ctl]:.1f} / {o.cpu['bench (probe)']:.1f}",
                      f"{o.machine:.0f} % (steal {o.steal:.1f} %), load {o.load}"])
@@ -484,6 +512,11 @@ def main():
                          "on the EventsExecutor gets nice instead: it spins during episodes)")
     ap.add_argument("--no-nops", action="store_true", help="skip the lockstep NOPS run")
     ap.add_argument("--only", default="", help="comma list of rt100, rt500, lockstep, nops (default all)")
+    ap.add_argument("--unobserved", action="store_true",
+                    help="also run each lockstep policy loop with the probe taking only the results")
+    ap.add_argument("--async-baseline", action="store_true",
+                    help="also run the lockstep policy loop (events) with rmw_fastrtps' asynchronous "
+                         "publication (its default; the nodes choose SYNCHRONOUS)")
     args = ap.parse_args()
     d100 = args.duration or (5.0 if args.quick else 60.0)
     d500 = args.duration_500 or (3.0 if args.quick else 20.0)
@@ -517,10 +550,16 @@ def main():
             print(f"  done: {name} ({o.window:.0f} s)", flush=True)
     lock = []
     if "lockstep" in only:
+        variants = [("", True, None)]
+        if args.unobserved:
+            variants.append((", unobserved", False, None))
         for ex in executors:
-            lock.append(run_loop(f"policy, {ex}", "lockstep", "policy", ex, dlock, record=record,
-                                 log_root=log_root, targets=targets, priority=args.priority))
-            print(f"  done: lockstep policy, {ex}", flush=True)
+            for suffix, observe, extra in variants + ([(", async", True, {PUBLICATION_ENV: "ASYNCHRONOUS"})]
+                                                      if args.async_baseline and ex == "events" else []):
+                name = f"policy, {ex}{suffix}"
+                lock.append(run_loop(name, "lockstep", "policy", ex, dlock, record=record, log_root=log_root,
+                                     targets=targets, priority=args.priority, observe=observe, extra_env=extra))
+                print(f"  done: lockstep {name}", flush=True)
     if "nops" in only:
         A = make_target_sets(ArmParams())["A"][None, :]
         lock.append(run_loop(f"NOPS, {args.nops_executor}", "lockstep", "nops", args.nops_executor, 0.0,

@@ -5,6 +5,7 @@ import textwrap
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from arm_sim import ArmParams, make_target_sets, rollout
 from arm_sim import bags, task
@@ -147,7 +148,11 @@ def test_foreign_and_corrupt_files_refused(tmp_path, episodes):
     # Garbage in the middle of a valid bag: the readable part is kept, the rest reported.
     good = bags.write_episode(tmp_path / "good", P, episodes[0])
     data = bytearray((good / "good.mcap").read_bytes())
-    mid = len(data) // 2
+    with open(good / "good.mcap", "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    # Garbage over the middle chunk's record header.  (Inside a chunk's compressed bytes it may pass
+    # unseen: rosbags writes chunks without a CRC and zstd frames without a checksum.)
+    mid = chunks[len(chunks) // 2].chunk_start_offset
     data[mid:mid + 64] = b"\xff" * 64
     (good / "good.mcap").write_bytes(bytes(data))
     c = bags.read_bag_file(good / "good.mcap")
@@ -174,3 +179,16 @@ def test_bag_schemas_are_self_contained_ros2msg_with_cdr_channels_as_foxglove_re
                 if not m.startswith(("MSG:", "="))}
         nested = {u for u in used if u.split("[")[0] not in primitives}
         assert nested <= defined, (schema.name, nested - defined)
+
+
+def test_metadata_yaml_reads_back_as_written():
+    """bags.yaml_block stands in for ruamel in rosbags' Writer: YAML must read its output as the data."""
+    from ruamel.yaml import YAML
+
+    data = {"rosbag2_bagfile_information": {
+        "version": 9, "names": ["/arm/state", "a b", "true", "1.5", "null", "x: y", "'q'", '"d"', "é", "", "-x"],
+        "empty_list": [], "empty_map": {}, "none": None, "flag": False, "float": 0.25,
+        "nested": [{"topic_metadata": {"name": "/t", "offered_qos_profiles": []}, "message_count": 3},
+                   [1, [2, 3]], {}],
+        "custom_data": {"adaptive_reach.info": json.dumps({"a": [1, 2], "b": "c: d"})}}}
+    assert YAML(typ="safe").load(bags.yaml_block(data)) == data

@@ -92,6 +92,21 @@ def test_bad_commands_are_refused_with_a_reason_and_never_applied(lockstep, u, w
     np.testing.assert_array_equal(sim.sim.state.q, q_before)
 
 
+@pytest.mark.parametrize("data,why", [(b"\x00\x01\x00\x00\x01", "truncated"), (b"\x01\x00\x00\x00" + bytes(60), "CDR"),
+                                      (b"\x00\x01\x00\x00" + bytes(12) + b"\xff\xff\x00\x00", "excitations")])
+def test_malformed_command_bytes_are_refused_and_never_applied(lockstep, data, why):
+    """The simulator takes /arm/command as raw CDR (arm_sim.cdr): bytes no MuscleCommand decodes to
+    are refused with the reason, like a wrong-sized command."""
+    sim, client = lockstep
+    client.reset((0.0, 0.44))
+    q_before = sim.sim.state.q.copy()
+    client.command_pub.publish(data)
+    assert wait_for(lambda: client.refusals, 5.0)
+    assert "malformed MuscleCommand" in client.refusals[-1] and why in client.refusals[-1]
+    assert sim.sim.refused == 1 and sim.sim.step == 0
+    np.testing.assert_array_equal(sim.sim.state.q, q_before)
+
+
 def test_episode_ends_in_the_goal_with_a_result_and_a_readable_bag(lockstep, tmp_path):
     sim, client = lockstep
     p = ArmParams()
