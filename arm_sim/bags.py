@@ -24,6 +24,7 @@ import os
 import re
 import shutil
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Iterable, Optional
 
@@ -191,6 +192,14 @@ def _point(store, xy, z: float = 0.0):
     return store.types["geometry_msgs/msg/Point"](x=float(xy[0]), y=float(xy[1]), z=float(z))
 
 
+@lru_cache(maxsize=None)
+def _definition(msgtype: str) -> tuple[str, str]:
+    """(ros2msg definition, RIHS01 hash) of a message type, generated once per process (rosbags would
+    generate them again for every connection of every bag: ~1 ms a bag)."""
+    store = typestore()
+    return store.generate_msgdef(msgtype, ros_version=2)[0], store.hash_rihs01(msgtype)
+
+
 class EpisodeBagWriter:
     """Streams one episode into a new rosbag2 MCAP folder.
 
@@ -222,7 +231,8 @@ class EpisodeBagWriter:
         self._writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
         self._writer.set_custom_data("adaptive_reach.info", json.dumps(self._info, sort_keys=True))
         self._writer.open()
-        self._conns = {topic: self._writer.add_connection(topic, msgtype, typestore=self._store)
+        self._conns = {topic: self._writer.add_connection(topic, msgtype, msgdef=_definition(msgtype)[0],
+                                                          rihs01=_definition(msgtype)[1])
                        for topic, msgtype in TOPICS.items()}
         self._flush_every = max(1, int(flush_every))
         self.fsync = bool(fsync)

@@ -16,7 +16,8 @@ Realtime (the simulator's wall-clock timer at control_rate):
   missed    the simulator's count (sum of EpisodeResult.missed_deadlines): ticks without a fresh command
   CPU       utime + stime of each node's process session over the window, as % of one core
 Lockstep (each command advances one control period): steps/s over the whole window (resets included)
-and inside episodes; for NOPS one or a few episodes (it re-plans at every state).
+and inside episodes, the controller's answer and the simulator's (command stamp -> next state stamp:
+its receive + step + publish); for NOPS one or a few episodes (it re-plans at every state).
 The baseline of the executor comparison is the EventsExecutor (the nodes' default), in the same run;
 ADAPTIVE_REACH_EXECUTOR=single|events chooses a node's executor (arm_sim.convert.run_node); a run
 named SIM:CONTROLLER (e.g. events:single) gives the two nodes different ones.
@@ -288,6 +289,7 @@ class Outcome:
     steal: float = 0.0                  # % of all cores' time taken by the hypervisor
     stalls: int = 0                     # goals the probe gave up (lost goal/result responses)
     seen_states: float = 1.0            # fraction of the episodes' states that reached the probe
+    sim_us: np.ndarray = field(default_factory=lambda: np.zeros(0))   # next state stamp - command stamp
 
 
 def analyse(name, probe, t0_ns, t1_ns, window, cpu, machine, load) -> Outcome:
@@ -304,7 +306,7 @@ def analyse(name, probe, t0_ns, t1_ns, window, cpu, machine, load) -> Outcome:
             # The simulator publishes an episode's last state after ending it: episode id 0, same step.
             states[current][step] = (recv, stamp)
     keep = [e for e, st in states.items() if e in results and 0 in st and t0_ns <= st[0][1] < t1_ns]
-    periods, answer, seen, first, late = [], [], [], [], 0
+    periods, answer, seen, first, late, sim = [], [], [], [], 0, []
     steps, covered, reached, missed = 0, 0.0, 0, 0
     cmds: dict = {}
     for recv, stamp, eid, step in list(probe.commands):
@@ -327,12 +329,15 @@ def analyse(name, probe, t0_ns, t1_ns, window, cpu, machine, load) -> Outcome:
                 first.append((c[1] - st[k][1]) / 1e6)
                 continue
             answer.append((c[1] - st[k][1]) / 1e3)
+            if k + 1 in st:
+                sim.append((st[k + 1][1] - c[1]) / 1e3)
             seen.append((c[0] - st[k][1]) / 1e3)
             if k + 1 in st and c[0] > st[k + 1][1]:
                 late += 1
     out = Outcome(name, window, len(keep), reached, steps, covered, np.array(periods), np.array(answer),
                   np.array(seen), np.array(first), missed, late, cpu, machine, load, probe.rejected,
                   turnaround(probe, states, keep))
+    out.sim_us = np.array(sim)
     out.seen_states = sum(len(states[e]) for e in keep) / max(1, sum(int(results[e].steps) + 1 for e in keep))
     return out
 
@@ -489,6 +494,7 @@ def lockstep_rows(outs):
         inside = o.steps / o.in_episode if o.in_episode > 0 else math.nan
         rows.append([o.name, f"{o.window:.1f} s / {o.episodes} ({o.reached} reached)", o.steps,
                      f"{whole:,.0f}", f"{inside:,.0f}", stats_us(o.answer_us) if o.answer_us.size else "-",
+                     stats_us(o.sim_us) if o.sim_us.size else "-",
                      f"{np.median(o.first_answer_ms):.0f}" if o.first_answer_ms.size else "-",
                      f"{o.cpu['arm_sim']:.1f} / {o.cpu[ctl]:.1f} / {o.cpu['bench (probe)']:.1f}",
                      f"{o.machine:.0f} % (steal {o.steal:.1f} %), load {o.load}"])
@@ -591,7 +597,8 @@ def main():
         print("\nLockstep closed loop (each command advances one 10 ms control period)")
         print(_common.table(lockstep_rows(lock),
                             ["run", "window / episodes", "steps", "steps/s (window)", "steps/s (in episodes)",
-                             "answer med/p99/max (us)", "step 0 answer (ms)", "CPU % sim / ctl / probe",
+                             "answer med/p99/max (us)", "sim: command -> next state (us)",
+                             "step 0 answer (ms)", "CPU % sim / ctl / probe",
                              "machine busy"]))
         for o in lock:
             if o.turnaround_ms:

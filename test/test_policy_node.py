@@ -138,3 +138,26 @@ def test_reach_time_limit_ends_the_episode_after_that_much_simulated_time(system
     assert r.outcome == "time_limit" and not r.reached and "time limit" in res.message
     assert r.steps == round(0.1 / ArmParams().dt_control)
     assert not res.success
+
+
+def test_malformed_state_bytes_are_ignored_and_the_episode_goes_on(system):
+    """The controllers take /arm/state as raw CDR (arm_sim.cdr): bytes that are no ArmState are logged
+    and dropped, nothing is commanded from them, and the next real state is answered as usual."""
+    from adaptive_reach.msg import ArmState
+    from arm_sim import convert
+    sim, pol, client = system
+    target, J, _ = reached_target()
+    junk = client.node.create_publisher(ArmState, "arm/state", convert.STATE_QOS)
+    assert client.wait(lambda: junk.get_subscription_count() >= 1, 5.0)
+    commands = []
+    pol.reach.command_pub.publish = lambda data, _p=pol.reach.command_pub.publish: (commands.append(data),
+                                                                                   _p(data))
+    for data in (b"", b"\x00\x01\x00\x00garbage", b"\x01\x00\x00\x00" + bytes(200)):
+        junk.publish(data)
+    time.sleep(0.3)
+    assert commands == [] and pol.reach.active is None
+    n = len(client.results)
+    client.publish_goal(target)
+    assert client.wait(lambda: len(client.results) > n, 20.0)
+    assert client.results[-1].reached and client.results[-1].cost == pytest.approx(J, abs=1e-9)
+    assert len(commands) == client.results[-1].steps
