@@ -26,7 +26,6 @@ import numpy as np
 from . import bags
 from .params import ArmParams
 from .plant import PlantState, control_step, hand_position, hand_velocity, inverse_kinematics, reachable
-from .task import in_goal
 
 #: The GIL switch interval (s) a background recorder sets if lower than the current one: a thread waiting
 #: for the GIL gets it from a busy one only after this long.  CPython's default 5 ms let the writer delay
@@ -67,10 +66,11 @@ def validate_command(u, n: int = 6) -> tuple[Optional[np.ndarray], str]:
         return None, "command is not a list of numbers"
     if arr.size != n:
         return None, f"command has {arr.size} values, expected {n}"
-    if not np.all(np.isfinite(arr)):
-        return None, "command holds NaN or inf"
-    if np.any(arr < 0.0) or np.any(arr > 1.0):
-        return None, f"command outside [0, 1] (min {arr.min():.3g}, max {arr.max():.3g})"
+    lo, hi = arr.min(), arr.max()
+    if not (lo >= 0.0 and hi <= 1.0):          # NaN fails both (two reductions: the hot path's check)
+        if not np.all(np.isfinite(arr)):
+            return None, "command holds NaN or inf"
+        return None, f"command outside [0, 1] (min {lo:.3g}, max {hi:.3g})"
     return arr, ""
 
 
@@ -327,9 +327,14 @@ class Simulator:
         self._hand_velocity = hand_velocity(self.params, state.q, state.qd)[0]
 
     def in_goal(self) -> bool:
+        """arm_sim.task.in_goal for this arm, from the kinematics computed once per state (the same
+        sums in the same order: test_simulator_in_goal_is_the_task_s checks it on random states)."""
         if not self.running:
             return False
-        return bool(in_goal(self.params, self.state, self.target[None, :])[0])
+        p, h, v = self.params, self._hand, self._hand_velocity
+        dx, dy = float(h[0] - self.target[0]), float(h[1] - self.target[1])
+        vx, vy = float(v[0]), float(v[1])
+        return dx * dx + dy * dy <= p.goal_radius ** 2 and vx * vx + vy * vy <= p.goal_speed ** 2
 
     def distance(self) -> float:
         return float(np.linalg.norm(self.hand() - self.target)) if self.running else math.nan

@@ -186,3 +186,27 @@ def test_a_killed_background_recorder_leaves_the_steps_it_was_given(tmp_path):
     (e,) = bags.read_episodes(folder)
     # 96 messages: four 20-message chunks, the rest flushed by the flush_period rule, none lost.
     assert not e.complete and e.controller == "killed" and e.steps == 31
+
+
+def test_simulator_in_goal_is_the_task_s():
+    """Simulator.in_goal decides from its cached kinematics as arm_sim.task.in_goal does, bit for bit,
+    also on states placed right at the goal set's edges."""
+    from arm_sim import in_goal, inverse_kinematics
+    from arm_sim.plant import PlantState
+
+    p = ArmParams()
+    rng = np.random.default_rng(3)
+    sim = Simulator(p)
+    target = np.array([0.1, 0.45])
+    sim.reset(target)
+    q_goal = inverse_kinematics(p, target[None, :])[0]
+    agree = 0
+    for k in range(3000):
+        scale = rng.choice([1e-4, 1e-3, 3e-3, 1e-2])
+        q = q_goal + rng.normal(0.0, scale, size=2)
+        qd = rng.normal(0.0, scale * 10, size=2)
+        sim._set_state(PlantState(q[None, :], qd[None, :], np.zeros((1, 6))))
+        ref = bool(in_goal(p, sim.state, target[None, :])[0])
+        assert sim.in_goal() == ref, (q, qd)
+        agree += ref
+    assert 100 < agree < 2900          # both sides of the edge were tried
