@@ -235,16 +235,26 @@ def blend(dist_old: Distribution, dist_new: Distribution, w) -> Distribution:
 
 
 def weighted_update(dist: Distribution, samples, costs, rho: float, sigma2_noise: float,
-                    w=None) -> Distribution:
+                    w=None, pool=None) -> Distribution:
     """The one updater: CEM (w None) or its weighted form (LCEPS), pure.
 
     w None: :func:`cem_update` on every parameter. w (D,) in [0, 1]: ``cem_update`` restricted to
     w > 0, then :func:`blend` of the old and new distributions with w.
+
+    pool: optional callable pool(var (D,), sigma2_noise) -> var (D,), applied to the fitted variance
+    before the blend. For samples confined to a subspace (ceps_tuner.protected.LocalSpace
+    .pool_variance): the per-coordinate elite variance of projected samples is the sampling variance
+    times each coordinate's leverage (r / n1 on average), so fitting it coordinate by coordinate
+    would shrink the exploration by that factor every iteration whatever the costs say; pooling
+    refits it per kept direction instead.
     """
     if w is None:
-        return cem_update(dist, samples, costs, rho, sigma2_noise)
-    return blend(dist, cem_update(dist, samples, costs, rho, sigma2_noise, mask=_active(w, dist.dim)),
-                 w)
+        new = cem_update(dist, samples, costs, rho, sigma2_noise)
+        return new if pool is None else Distribution(new.mean, pool(new.var, sigma2_noise))
+    new = cem_update(dist, samples, costs, rho, sigma2_noise, mask=_active(w, dist.dim))
+    if pool is not None:
+        new = Distribution(new.mean, pool(new.var.copy(), sigma2_noise))
+    return blend(dist, new, w)
 
 
 # ------------------------------------------------------------------------------------ ask / tell
@@ -331,14 +341,16 @@ class CEM:
         return sample(self._state.dist, self.settings.n_samples, rng,
                       _active(weights, self._state.dist.dim), out)
 
-    def tell(self, samples, costs, weights=None) -> CEMRecord:
-        """Update the distribution from samples (N, D) and their costs (N,); weights as in ask.
+    def tell(self, samples, costs, weights=None, pool=None) -> CEMRecord:
+        """Update the distribution from samples (N, D) and their costs (N,); weights as in ask;
+        pool as in :func:`weighted_update` (a refit of the variance of subspace-confined samples).
 
         Returns the iteration's CEMRecord (also appended to the history).
         """
         st, s = self._state, self.settings
         costs = np.asarray(costs, dtype=np.float64)
-        st.dist = weighted_update(st.dist, samples, costs, s.elite_fraction, s.sigma2_noise, weights)
+        st.dist = weighted_update(st.dist, samples, costs, s.elite_fraction, s.sigma2_noise, weights,
+                                  pool)
         finite = np.isfinite(costs)
         best = int(np.argmin(np.where(finite, costs, np.inf)))
         if costs[best] < st.best_cost:
@@ -352,6 +364,11 @@ class CEM:
         st.history.append(record)
         st.iteration += 1
         return record
+
+    def recentre(self, mean) -> None:
+        """Move the distribution's mean to mean (D,), keeping its variance (e.g. back to a mean that
+        kept a constraint the last update broke)."""
+        self._state.dist = Distribution(mean, self._state.dist.var)
 
     def stop(self) -> bool:
         """True when max_iterations iterations have been told."""

@@ -27,20 +27,62 @@ episode whose every state sees no change at all is exactly the same episode.
 
 Cost per LCEPS iteration: one recorded episode on the target and one on each reference target (as
 the "share" weighting), plus a generalised eigenproblem of size n1 per matched classifier.
+
+Three things make the search work inside that space (issue 5; measured from the DAgger policy that
+`adaptive-reach reproduce --profile quick` retrains, where the earlier form closed 18 % of B's gap in
+50 iterations against 88 % from the shipped policy):
+
+* The variance is refit per kept direction (:meth:`LocalSpace.pool_variance`). CEM fits a diagonal
+  variance, coordinate by coordinate, to the elites; of projected samples that is the sampling
+  variance times each coordinate's leverage diag(V_i V_i^T), r_i / n1 on average, so the
+  exploration of every shared classifier shrank by about that factor per iteration whatever the
+  costs said (1/7 for one kept direction; on B the median variance fell from 0.01 to 4.8e-4 in one
+  iteration and to 1.7e-5 in eight) and the search went on in the few free classifiers only.
+* The best evaluated sample is kept (ceps_tuner.tuning.tune, keep_best). The goal set is a threshold:
+  B's episode from the retrained policy leaves every classifier's receptive field once it passes B
+  (no classifier matches its last 110 states, so nothing can bring it back) and the allowed
+  directions carry only 0.5-1 % of the command sensitivity on the approach, so the few samples that
+  reach are narrow hits that the average of the elites (CEM's mean) does not reach. Episodes are
+  deterministic, so a sample's cost is exact and keeping the best is not a winner's curse.
+* A check of the reference costs (:func:`reference_admissible`). The protection is first order in the
+  commands, but a reference episode that only just reaches its goal (L[21] from the retrained policy
+  enters the goal set at 0.0475 m/s against the 0.05 m/s bound) is tipped out of it by command
+  changes of 1e-4, costing about 5 % of L's mean J. The reference episodes are run at every mean
+  anyway, so their costs are a free exact check: a mean that breaks them is replaced by the last one
+  that did not, and a kept best sample is checked on them before it is returned.
+
+With the three, the paper's sigma2_0 = 0.1 can be used (the reproduce profiles' protected_sigma2_init):
+over seeds 0-4, 50 iterations of N = 100, rho 0.2, sigma2_noise 1e-6, goal weight 0.2 closed 82-95 %
+of B's gap from the retrained policy and 65-87 % from the shipped one, 94-102 % of A's, with L's mean J
+within 0.13 % (the check reverted up to 11 means on A from the retrained policy).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import scipy.linalg
 
-__all__ = ["LocalSpace", "gram_matrices", "protected_space", "PROTECTED_RATIO"]
+__all__ = ["LocalSpace", "episode_data", "gram_matrices", "protected_space", "PROTECTED_RATIO",
+           "REFERENCE_TOLERANCE", "reference_admissible"]
 
 #: The default eigenvalue threshold: a kept direction changes the target's commands at least this many
 #: times more than an average reference episode's.
 PROTECTED_RATIO = 1000.0
+#: The default admissibility of a mean: the mean J over the reference episodes may rise by at most this
+#: fraction of its starting magnitude (1 %; one reference episode that stops reaching its goal costs
+#: about 5 % over the 50 targets of L, so any such loss is caught).
+REFERENCE_TOLERANCE = 0.01
+
+
+def reference_admissible(costs, baseline, tolerance: float = REFERENCE_TOLERANCE) -> bool:
+    """True when the mean of the reference costs (n_ref,) exceeds the mean of baseline (n_ref,) by at
+    most tolerance x |mean baseline| (an improvement is always admissible)."""
+    costs, baseline = np.asarray(costs, dtype=float), np.asarray(baseline, dtype=float)
+    rise = float(costs.mean() - baseline.mean())
+    return bool(np.isfinite(rise) and rise <= tolerance * abs(float(baseline.mean())))
 
 
 @dataclass
@@ -50,12 +92,22 @@ class LocalSpace:
     weights (D,) in [0, 1] as in LCEPS (here 1 on the classifiers that keep a direction, else 0);
     bases: {classifier index: V (n1, r) orthonormal}; block: (m, n1), the shape of one W_i;
     episodes: how many episodes finding the space took.
+
+    Found by running theta's episodes, the space also carries what they cost: target_cost (J of the
+    target's episode) and reference_costs (J (n_ref,) of each reference episode), at no extra
+    episode. admissible: whether theta itself keeps the reference movements (None: not judged; set
+    by a caller that knows their starting costs, e.g. ceps_tuner.tuning.PolicyEvaluator with
+    :func:`reference_admissible`; LCEPS goes back to the last admissible mean when it gets a space
+    that is not, see ceps_tuner.search.LCEPS).
     """
 
     weights: np.ndarray
     bases: dict
     block: tuple
     episodes: int = 0   #: episodes run to find the space (the target's and the reference ones)
+    target_cost: float = float("nan")
+    reference_costs: Optional[np.ndarray] = None
+    admissible: Optional[bool] = None
 
     @property
     def dimension(self) -> int:
@@ -73,16 +125,63 @@ class LocalSpace:
         d[:, ~keep] = 0.0
         return deltas
 
+    def pool_variance(self, var: np.ndarray, sigma2_noise: float = 0.0) -> np.ndarray:
+        """The CEM variance refit per kept direction (in place on var (D,); returns var).
 
-def gram_matrices(policy, theta: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        The samples are mu + P_i d with d ~ N(0, diag(sigma2)) and P_i = V_i V_i^T, so the elite
+        deviations of one row of W_i lie in span(V_i) and the per-coordinate elite variance that
+        CEM fits is (for an isotropic sigma2) sigma2 times the coordinate's leverage diag(P_i),
+        which averages r_i / n1: fitted per coordinate, the exploration would shrink by about that
+        factor every iteration whatever the costs (x 1/7 for one kept direction of 7) and reach the
+        noise floor within a few iterations. Instead, for each classifier with a proper subspace
+        (r_i < n1) and each of its m rows, the elite variance is pooled into the maximum-likelihood
+        variance of an isotropic Gaussian on span(V_i): sigma2 = (trace of the row's elite variance
+        - n1 sigma2_noise) / r_i + sigma2_noise, written to all n1 coordinates. An isotropic
+        variance does not depend on the basis, so it also carries over unchanged when the next
+        iteration re-bases the space (the mean moved). Classifiers that keep every direction keep
+        CEM's per-coordinate variance.
+        """
+        m, n1 = self.block
+        v = var.reshape(-1, m, n1)
+        for i, basis in self.bases.items():
+            r = basis.shape[1]
+            if r < n1:
+                pooled = (v[i].sum(axis=1) - n1 * sigma2_noise) / r + sigma2_noise
+                v[i] = np.maximum(pooled, sigma2_noise)[:, None]
+        return var
+
+
+def episode_data(policy, theta: np.ndarray, targets: np.ndarray, params=None) -> tuple[list, np.ndarray]:
+    """(inputs, J): the inputs X (K_b + 1, n) at every state of theta's closed-loop episode to each
+    target b (as XCSFPolicy.episode_inputs) and each episode's cost J (M,), from one recorded rollout
+    on the plant params (default the policy's)."""
+    from arm_sim import rollout
+    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+    res = rollout(params or policy.params, policy.with_samples(np.asarray(theta, dtype=float)[None, :],
+                                                     np.zeros(len(targets), dtype=np.int64)),
+                  targets, record=True)
+    tr = res.trajectories
+    inputs = []
+    for b in range(len(targets)):
+        k = int(res.steps[b])
+        inputs.append(policy.features(tr.q[b, :k + 1], tr.qd[b, :k + 1],
+                                      np.broadcast_to(targets[b], (k + 1, 2))))
+    return inputs, np.asarray(res.J, dtype=float)
+
+
+def gram_matrices(policy, theta: np.ndarray, targets: np.ndarray,
+                  inputs: Optional[list] = None) -> tuple[np.ndarray, np.ndarray]:
     """(G (na, n1, n1), states (na,)): sum over theta's episodes to targets of a_i^2 z_i z_i^T per
-    classifier, and the number of states each classifier matched."""
+    classifier, and the number of states each classifier matched. inputs: those episodes' inputs
+    (:func:`episode_data`) when already run."""
     model = policy.model
     na, n1 = model.n_active, model.n_in + 1
     fit, centre = np.asarray(model.fitness), np.asarray(model.centre)
     G = np.zeros((na, n1, n1))
     hits = np.zeros(na, dtype=np.int64)
-    for x in policy.episode_inputs(theta, targets):
+    if inputs is None:
+        inputs = episode_data(policy, theta, targets)[0]
+    for x in inputs:
         match = model.match(x)
         fm = match * fit
         total = fm.sum(axis=1, keepdims=True)
@@ -100,17 +199,21 @@ def gram_matrices(policy, theta: np.ndarray, targets: np.ndarray) -> tuple[np.nd
 
 
 def protected_space(policy, theta: np.ndarray, target: np.ndarray, reference_targets: np.ndarray,
-                    ratio: float = PROTECTED_RATIO) -> LocalSpace:
+                    ratio: float = PROTECTED_RATIO, params=None) -> LocalSpace:
     """The LocalSpace of theta's episode to target, protecting theta's episodes to reference_targets.
 
     ratio: a kept direction changes the command along the target's episode at least ratio times more
-    than along an average reference episode (see the module docstring).
+    than along an average reference episode (see the module docstring). params: the plant the
+    episodes run on (default the policy's). The space's admissible is left None (not judged).
     """
     model = policy.model
     m, n1 = model.n_out, model.n_in + 1
-    g_tgt, h_tgt = gram_matrices(policy, theta, np.asarray(target, dtype=float).reshape(1, 2))
+    target = np.asarray(target, dtype=float).reshape(1, 2)
+    x_tgt, j_tgt = episode_data(policy, theta, target, params)
+    g_tgt, h_tgt = gram_matrices(policy, theta, target, x_tgt)
     ref = np.asarray(reference_targets, dtype=float).reshape(-1, 2)
-    g_ref, h_ref = gram_matrices(policy, theta, ref)
+    x_ref, j_ref = episode_data(policy, theta, ref, params)
+    g_ref, h_ref = gram_matrices(policy, theta, ref, x_ref)
     g_ref /= len(ref)
     bases = {}
     for i in np.flatnonzero(h_tgt > 0):
@@ -124,4 +227,5 @@ def protected_space(policy, theta: np.ndarray, target: np.ndarray, reference_tar
             bases[int(i)] = np.linalg.qr(vec)[0]
     weights = np.zeros((model.n_active, m * n1))
     weights[list(bases)] = 1.0
-    return LocalSpace(weights=weights.reshape(-1), bases=bases, block=(m, n1), episodes=1 + len(ref))
+    return LocalSpace(weights=weights.reshape(-1), bases=bases, block=(m, n1), episodes=1 + len(ref),
+                      target_cost=float(j_tgt[0]), reference_costs=j_ref)

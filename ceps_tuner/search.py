@@ -19,7 +19,10 @@ The caller owns the rollouts and provides two callables:
         expanded over the classifier's slice of theta). Counted as one episode. It may instead
         return an object with `weights` (D,) and `project(deltas (N, D)) -> (N, D)`
         (ceps_tuner.protected.LocalSpace): the samples' perturbations from the mean are then
-        projected before they are evaluated (and its `episodes`, if present, is the count).
+        projected before they are evaluated (and its `episodes`, if present, is the count). Such an
+        object may also have `pool_variance(var (D,), sigma2_noise) -> var (D,)` (the fitted
+        variance is refit per direction of the subspace, see ceps_tuner.cem.weighted_update) and
+        `admissible` (True / False, or None for not judged; see the guard below).
 
 GCEPS iteration k: samples theta_i ~ N(mu_k, sigma2_k); J(theta_i) = (1/M) sum_m J_m(theta_i); CEM
 update of every parameter (w = 1).
@@ -28,6 +31,14 @@ LCEPS iteration k: pick a target m; w = matched(mu_k, target_m); samples with si
 J(theta_i) = J_m(theta_i); CEM update restricted to w > 0, then blended with w (the variance of a
 parameter the target does not touch keeps its own value, so each region keeps its own exploration
 state). Both are :func:`ceps_tuner.cem.weighted_update` through one :class:`ceps_tuner.cem.CEM`.
+
+LCEPS's guard (when matched's spaces judge their mean, `admissible` not None): a space whose mean is
+not admissible (e.g. the protected movements' costs rose, ceps_tuner.tuning) means the last update
+broke a constraint the samples are not checked against; the mean goes back to the last admissible
+one (its variance stays) and the iteration samples around it. The final mean mu_K is judged too (one
+more matched call), and SearchResult.theta is the last admissible mean. On one target LCEPS also
+keeps the evaluated parameter vector (sample or mean) of lowest cost (SearchResult.best_theta): all
+costs are then of the same deterministic episode, so they are exact and comparable.
 
 Target choice for LCEPS (``SearchSettings.target_selection``): "sweep" takes targets 0, 1, ..., M-1,
 0, ... in turn; "active" is :class:`ActiveTargetSelector` (a UCB rule on expected improvement, see
@@ -120,16 +131,21 @@ class IterationRecord:
 class SearchResult:
     """Outcome of a search.
 
-    theta (D,): the final mean mu_K (the policy to use, as in the paper); var (D,): the final
+    theta (D,): the final mean mu_K (the policy to use, as in the paper; with LCEPS's guard, the
+    last admissible mean, see LCEPS); var (D,): the final
     sigma2_K (pass it back as var0 to continue with each region's exploration state). history: one
     IterationRecord per iteration. iterations, total_episodes, elapsed (s). stopped_by: 'iterations',
     'time' or 'cancelled'. target_costs (M,): latest measured cost of the mean policy per target (NaN
     where never measured). best_mean_theta / best_mean_cost / best_mean_iteration: GCEPS only (costs
     of the evaluated means are comparable there): the evaluated mu_k of lowest J; None / NaN / -1
-    otherwise.
+    otherwise. best_theta / best_cost / best_iteration: LCEPS on one target (every cost is then of
+    the same episode, and episodes are deterministic, so each is exact): the evaluated parameter
+    vector, sample or mean, of lowest cost and the iteration that drew it; None / NaN / -1 otherwise.
+    reverted: LCEPS iterations whose mean was not admissible and was replaced by the last admissible
+    one (see LCEPS).
     """
 
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     theta: np.ndarray
     var: np.ndarray
@@ -142,6 +158,10 @@ class SearchResult:
     best_mean_theta: np.ndarray | None = None
     best_mean_cost: float = math.nan
     best_mean_iteration: int = -1
+    best_theta: np.ndarray | None = None
+    best_cost: float = math.nan
+    best_iteration: int = -1
+    reverted: int = 0
 
     def to_dict(self) -> dict:
         """A JSON-able dict (arrays as lists) with 'class' and 'version' keys."""
@@ -153,7 +173,10 @@ class SearchResult:
                 "best_mean_theta": (None if self.best_mean_theta is None
                                     else self.best_mean_theta.tolist()),
                 "best_mean_cost": self.best_mean_cost,
-                "best_mean_iteration": self.best_mean_iteration}
+                "best_mean_iteration": self.best_mean_iteration,
+                "best_theta": None if self.best_theta is None else self.best_theta.tolist(),
+                "best_cost": self.best_cost, "best_iteration": self.best_iteration,
+                "reverted": self.reverted}
 
     @classmethod
     def from_dict(cls, d) -> "SearchResult":
@@ -165,11 +188,13 @@ class SearchResult:
         if not isinstance(version, int) or version > cls.VERSION:
             raise ValueError(f"{cls.__name__} version {version!r} is newer than this software")
         names = {"theta", "var", "history", "iterations", "total_episodes", "elapsed", "stopped_by",
-                 "target_costs", "best_mean_theta", "best_mean_cost", "best_mean_iteration"}
+                 "target_costs", "best_mean_theta", "best_mean_cost", "best_mean_iteration",
+                 "best_theta", "best_cost", "best_iteration", "reverted"}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown {cls.__name__} keys: {unknown}")
         best = d.get("best_mean_theta")
+        best_sample = d.get("best_theta")
         return cls(theta=np.asarray(d["theta"], dtype=np.float64),
                    var=np.asarray(d["var"], dtype=np.float64),
                    history=[IterationRecord(**r) for r in d["history"]],
@@ -178,7 +203,11 @@ class SearchResult:
                    target_costs=np.asarray(d["target_costs"], dtype=np.float64),
                    best_mean_theta=None if best is None else np.asarray(best, dtype=np.float64),
                    best_mean_cost=float(d.get("best_mean_cost", math.nan)),
-                   best_mean_iteration=int(d.get("best_mean_iteration", -1)))
+                   best_mean_iteration=int(d.get("best_mean_iteration", -1)),
+                   best_theta=None if best_sample is None else np.asarray(best_sample, dtype=np.float64),
+                   best_cost=float(d.get("best_cost", math.nan)),
+                   best_iteration=int(d.get("best_iteration", -1)),
+                   reverted=int(d.get("reverted", 0)))
 
 
 # ------------------------------------------------------------------------------ target selection
@@ -444,7 +473,8 @@ class LCEPS(_Search):
         active selection and reference costs, once before the first with (1, D) and all targets);
         progress(iteration, best_cost, mean_cost, elapsed) after each iteration (lowest and mean
         cost of its samples, s since the start); cancel() -> True stops between iterations;
-        on_iteration(record, mu_{k+1}) after each. All randomness comes from rng.
+        on_iteration(record, mu_{k+1}) after each (before the guard judges it). All randomness
+        comes from rng. With the guard (module docstring), one more matched call judges mu_K.
         """
         t0 = time.perf_counter()
         s = self.settings
@@ -462,21 +492,46 @@ class LCEPS(_Search):
         else:
             selector = SweepSelector(m_targets)
 
-        def step(cem, rng):
-            m = selector.select()
-            target = self.targets[m].copy()
-            space = matched(cem.distribution.mean, _read_only(target.copy()))
+        single = m_targets == 1
+        best = {"theta": None, "cost": math.inf, "iteration": -1, "k": 0}
+        # the guard (module docstring): the last admissible mean, its space and that space's target
+        good = {"mean": None, "space": None, "target": -1, "reverted": 0, "guarded": False}
+
+        def local_space(mean, m):
+            space = matched(mean, _read_only(self.targets[m].copy()))
             project = getattr(space, "project", None)
             w = np.asarray(space.weights if project is not None else space, dtype=np.float64)
             if w.shape != (dim,):
                 raise ValueError(f"matched must return weights of shape ({dim},), got {w.shape}")
             if not np.isfinite(w).all() or (w < 0.0).any() or (w > 1.0).any():
                 raise ValueError("matched must return weights in [0, 1]")
+            return space, project, w, int(getattr(space, "episodes", 1))
+
+        def step(cem, rng):
+            k = best["k"]
+            best["k"] += 1
+            m = selector.select()
+            target = self.targets[m].copy()
+            space, project, w, episodes = local_space(cem.distribution.mean, m)
+            if getattr(space, "admissible", None) is not None:
+                good["guarded"] = True
+                if space.admissible or good["mean"] is None:
+                    good.update(mean=cem.distribution.mean, space=space, target=m)
+                else:   # the last update broke the reference movements: back to the last good mean
+                    good["reverted"] += 1
+                    cem.recentre(good["mean"])
+                    if good["target"] == m:
+                        space = good["space"]
+                        project, w = space.project, np.asarray(space.weights, dtype=np.float64)
+                    else:
+                        space, project, w, more = local_space(cem.distribution.mean, m)
+                        episodes += more
+                        good.update(space=space, target=m)
             if not (w > 0.0).any():  # the mean's trajectory matched nothing: nothing to tune
                 selector.update(m, math.nan, np.empty(0))
                 return {"target": m, "best_cost": math.nan, "mean_cost": math.nan,
                         "mean_policy_cost": math.nan, "n_active": 0, "n_nonfinite": 0,
-                        "episodes": 1}
+                        "episodes": episodes}
             batch, samples = _ask_batch(cem, rng, w, s.evaluate_mean)
             n = samples.shape[0]
             if project is not None:   # perturbations restricted to a subspace (ceps_tuner.protected)
@@ -486,12 +541,30 @@ class LCEPS(_Search):
             mean_cost = math.nan
             if s.evaluate_mean:
                 mean_cost = target_costs[m] = float(costs[n])
-            rec = cem.tell(samples, costs[:n], w)
+            if single:   # every row is an exact cost of the same episode: keep the best evaluated
+                finite = np.where(np.isfinite(costs), costs, np.inf)
+                i = int(np.argmin(finite))
+                if finite[i] < best["cost"]:
+                    best.update(theta=batch[i].copy(), cost=float(finite[i]), iteration=k)
+            rec = cem.tell(samples, costs[:n], w, getattr(space, "pool_variance", None))
             selector.update(m, mean_cost, costs[:n])
             return {"target": m, "best_cost": rec.best_cost, "mean_cost": rec.mean_cost,
                     "mean_policy_cost": mean_cost, "n_active": rec.n_active,
-                    "n_nonfinite": rec.n_nonfinite,
-                    "episodes": costs.size + int(getattr(space, "episodes", 1))}
+                    "n_nonfinite": rec.n_nonfinite, "episodes": costs.size + episodes}
 
-        return self._loop(step, cem, rng, progress, cancel, episodes0, target_costs, t0,
-                          False, on_iteration)
+        result = self._loop(step, cem, rng, progress, cancel, episodes0, target_costs, t0,
+                            False, on_iteration)
+        if good["guarded"] and result.iterations:
+            # mu_K itself: admissible, or the last admissible mean (one more space, 1 + n_ref episodes)
+            m = int(result.history[-1].target)
+            space, _, _, more = local_space(result.theta, m)
+            result.total_episodes += more
+            if space.admissible is False and good["mean"] is not None:
+                result.theta = good["mean"].copy()
+                good["reverted"] += 1
+        if best["theta"] is not None:
+            result.best_theta, result.best_cost = best["theta"], best["cost"]
+            result.best_iteration = best["iteration"]
+        result.reverted = good["reverted"]
+        result.elapsed = time.perf_counter() - t0
+        return result

@@ -18,7 +18,7 @@ import numpy as np
 from arm_sim import ArmParams, rollout
 
 from .cem import CEMSettings
-from .protected import PROTECTED_RATIO, protected_space
+from .protected import PROTECTED_RATIO, REFERENCE_TOLERANCE, protected_space, reference_admissible
 from .search import GCEPS, LCEPS, SearchResult, SearchSettings
 
 METHODS = ("lceps", "gceps", "lceps-active")
@@ -30,7 +30,9 @@ METHODS = ("lceps", "gceps", "lceps-active")
 #: did, so the reference targets' episodes (and their costs) stay exactly as they were.
 #: 'protected' (ours, ceps_tuner.protected): every classifier this episode matched, but perturbed only
 #: in the directions of its weights that the reference episodes see protected_ratio times less than
-#: this one, so the reference movements keep their commands while the shared classifiers still move.
+#: this one, so the reference movements keep their commands while the shared classifiers still move;
+#: its variance is refit per kept direction, a mean that raises the reference costs is undone and
+#: the best evaluated sample is kept (see tune and ceps_tuner.protected).
 WEIGHTINGS = ("binary", "share", "exclusive", "protected")
 
 
@@ -54,7 +56,8 @@ class PolicyEvaluator:
     def __init__(self, policy, params: Optional[ArmParams] = None, max_batch: int = 20000,
                  weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
                  goal_weight: float = 0.0, guard_targets: Optional[np.ndarray] = None,
-                 guard_weight: float = 0.0, protected_ratio: float = PROTECTED_RATIO):
+                 guard_weight: float = 0.0, protected_ratio: float = PROTECTED_RATIO,
+                 reference_tolerance: Optional[float] = REFERENCE_TOLERANCE):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
         if weighting in ("share", "exclusive", "protected") and reference_targets is None:
@@ -67,6 +70,16 @@ class PolicyEvaluator:
         self.goal_weight = float(goal_weight)
         self.protected_ratio = float(protected_ratio)
         self.episodes = 0
+        # The protected weighting's reference check: the reference movements' costs under the
+        # policy's own parameters (where the search starts); a mean whose reference episodes (run
+        # anyway to find its space) cost more than reference_tolerance x that is not admissible
+        # (None: no check). The baseline is the first space's when that is at the policy's own
+        # parameters (LCEPS's first is), else run once (baseline_episodes).
+        self.reference_tolerance = None if reference_tolerance is None else float(reference_tolerance)
+        self.checks_references = weighting == "protected" and self.reference_tolerance is not None
+        self.reference_baseline = None
+        self.baseline_episodes = 0
+        self._theta_start = policy.get_param_vector().copy()
         # Guard (ours): every candidate also runs on guard_targets, and its search cost grows by
         # guard_weight x the mean increase of J there over the starting policy's (never a bonus), so a
         # search on one target pays for what it breaks elsewhere.
@@ -113,7 +126,14 @@ class PolicyEvaluator:
         target = np.asarray(target, dtype=float).reshape(1, 2)
         if self.weighting == "protected":
             self.episodes += 1 + len(self.reference_targets)   # protected_space's two rollouts
-            return protected_space(self.policy, theta, target, self.reference_targets, self.protected_ratio)
+            space = protected_space(self.policy, theta, target, self.reference_targets,
+                                    self.protected_ratio, self.params)
+            if self.checks_references:
+                if self.reference_baseline is None and np.array_equal(theta, self._theta_start):
+                    self.reference_baseline = space.reference_costs.copy()
+                space.admissible = reference_admissible(space.reference_costs, self._baseline(),
+                                                        self.reference_tolerance)
+            return space
         own = self._match_counts(theta, target)[0]
         if self.weighting == "binary":
             per_classifier = (own > 0).astype(float)
@@ -126,6 +146,29 @@ class PolicyEvaluator:
                     per_classifier = np.where(own > 0, own / (own + ref), 0.0)
         size = self.policy.model.n_out * (self.policy.model.n_in + 1)
         return np.repeat(per_classifier, size)
+
+    def _reference_costs(self, theta: np.ndarray) -> np.ndarray:
+        """J (n_ref,) of theta on the reference targets (len(reference_targets) episodes)."""
+        ref = self.reference_targets
+        self.episodes += len(ref)
+        sample = np.zeros(len(ref), dtype=np.int64)
+        return rollout(self.params, self.policy.with_samples(np.asarray(theta, dtype=float)[None, :],
+                                                             sample), ref).J
+
+    def _baseline(self) -> np.ndarray:
+        """The reference costs of the policy's own parameters (run here if no space gave them)."""
+        if self.reference_baseline is None:
+            self.reference_baseline = self._reference_costs(self._theta_start)
+            self.baseline_episodes += len(self.reference_targets)
+        return self.reference_baseline
+
+    def admissible(self, theta: np.ndarray) -> bool:
+        """Whether theta keeps the reference movements (the protected weighting's reference check;
+        len(reference_targets) episodes); True when there is no check."""
+        if not self.checks_references:
+            return True
+        baseline = self._baseline()
+        return reference_admissible(self._reference_costs(theta), baseline, self.reference_tolerance)
 
     def costs(self, theta: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """J (M,) of one theta on each target."""
@@ -140,7 +183,9 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          reference_targets: Optional[np.ndarray] = None,
          goal_weight: float = 0.0, on_iteration: Optional[Callable] = None,
          guard_targets: Optional[np.ndarray] = None, guard_weight: float = 0.0,
-         protected_ratio: float = PROTECTED_RATIO) -> tuple[np.ndarray, SearchResult]:
+         protected_ratio: float = PROTECTED_RATIO,
+         reference_tolerance: Optional[float] = REFERENCE_TOLERANCE,
+         keep_best: Optional[bool] = None) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
@@ -151,6 +196,24 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     guard_weight x the mean rise of J on guard_targets (see PolicyEvaluator). protected_ratio: the
     'protected' weighting's eigenvalue threshold (ceps_tuner.protected). on_iteration(record,
     mean): see ceps_tuner.search.
+
+    reference_tolerance ('protected' only; None = off): the reference check. The reference
+    episodes are run at every mean anyway (to find its space), so their costs come free: a mean
+    whose mean J over the reference targets rose by more than reference_tolerance x |its starting
+    value| is not admissible, and LCEPS goes back to the last admissible mean
+    (SearchResult.reverted counts them); the returned mean is admissible. The Gram protection is
+    first order in the commands, while J has a threshold (the reward for entering the goal set): a
+    reference episode that only just reached its goal can be tipped out of it by a command change
+    of 1e-4, which the check catches. Its baseline is the reference costs of the first space (at
+    the policy's own parameters), so it costs no episode.
+
+    keep_best (default: on for 'protected' LCEPS on one target): the result is the evaluated
+    parameter vector of lowest search cost (a sample or a mean, SearchResult.best_theta) instead of
+    the final mean mu_K when it is cheaper than mu_K (one more episode to cost mu_K) and, with the
+    reference check, admissible (len(reference_targets) more episodes). Episodes are deterministic,
+    so its cost is exact, not a lucky draw: CEM's mean averages the elites, and where only a few
+    samples reach the goal set (a threshold) the average of the elites may not. The extra episodes
+    are added to SearchResult.total_episodes.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
@@ -162,7 +225,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
                             target_selection="active" if method == "lceps-active" else "sweep")
     evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets,
                                 goal_weight=goal_weight, guard_targets=guard_targets,
-                                guard_weight=guard_weight, protected_ratio=protected_ratio)
+                                guard_weight=guard_weight, protected_ratio=protected_ratio,
+                                reference_tolerance=reference_tolerance)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(
@@ -172,7 +236,17 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
                        reference_costs=reference_costs).run(
             evaluator.evaluate, evaluator.matched, rng, progress=progress, cancel=cancel,
             on_iteration=on_iteration)
-    return result.theta.copy(), result
+    theta = result.theta.copy()
+    result.total_episodes += evaluator.baseline_episodes   # 0 when LCEPS's first space gave it
+    if keep_best is None:
+        keep_best = method == "lceps" and weighting == "protected"
+    if keep_best and result.best_theta is not None:
+        episodes = evaluator.episodes
+        if result.best_cost < evaluator.evaluate(theta[None], targets)[0, 0] \
+                and evaluator.admissible(result.best_theta):
+            theta = result.best_theta.copy()
+        result.total_episodes += evaluator.episodes - episodes
+    return theta, result
 
 
 def evaluate_theta(policy, theta: np.ndarray, targets: np.ndarray) -> dict:

@@ -29,21 +29,24 @@ import numpy as np
 #: exp3_gceps_iterations: GCEPS iterations over T (N x (M + 1) episodes each); the LCEPS runs of
 #: experiment 3 get the same number of episodes; grid: the map's grid size; goal_weight: the shaping
 #: of the search cost (see ceps_tuner.tuning); sigma2_init, elite_fraction: the CEM's;
-#: protected_sigma2_init: LCEPS-PROTECTED's sigma2_0 (its perturbations are confined to directions the L
-#: movements do not see, so it can explore 10x wider than the paper's mask, which breaks L at 0.01).
+#: protected_sigma2_init: LCEPS-PROTECTED's sigma2_0, the paper's 0.1 (its perturbations are confined to
+#: directions the L movements do not see, so it can explore 100x wider than the paper's mask, which
+#: breaks L at 0.01; a mean that raises L's J anyway is undone, see ceps_tuner.tuning.tune). Measured
+#: over seeds 0-4 from the shipped and the retrained DAgger policy (issue 5), 0.1 closed 65-102 % of the
+#: A and B gaps (0.01: 57-67 % on B from the retrained policy; 0.03: one run of six at 22-29 %).
 PROFILES = {
     "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share", "lceps-exclusive"),
               "exp3_gceps_iterations": 2, "samples": 100,
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
-              "protected_sigma2_init": 0.01},
+              "protected_sigma2_init": 0.1},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
               "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
-              "protected_sigma2_init": 0.01,
+              "protected_sigma2_init": 0.1,
               "exp3_stride": 8},
     "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
               "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
-              "protected_sigma2_init": 0.01},
+              "protected_sigma2_init": 0.1},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
 EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-protected", "lceps", "protected"),

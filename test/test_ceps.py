@@ -478,6 +478,8 @@ def test_search_result_json_round_trip_keeps_every_field():
         value, other = getattr(res, name), getattr(back, name)
         if isinstance(value, np.ndarray):
             np.testing.assert_array_equal(value, other)
+        elif isinstance(value, float) and math.isnan(value):   # e.g. best_cost: LCEPS's only
+            assert math.isnan(other), name
         else:
             assert value == other, name
     assert isinstance(back.history[0], IterationRecord)
@@ -605,6 +607,166 @@ def test_protected_lceps_improves_B_and_keeps_L():
                       cem=CEMSettings(n_samples=30, sigma2_init=0.01, elite_fraction=0.2, sigma2_noise=1e-6),
                       weighting="protected", reference_targets=L, goal_weight=0.2)
     assert res.history[0].episodes == 31 + 1 + len(L)
+    # the result is the final (admissible) mean or the best evaluated sample, whichever costs less
+    assert res.best_theta is not None and res.best_cost <= min(r.best_cost for r in res.history)
+    assert np.array_equal(theta, res.theta) or np.array_equal(theta, res.best_theta)
     before, after = evaluate_thetas(pol, np.stack([theta0, theta]), np.vstack([B, L]))["J"]
     assert after[0] < before[0]                                                  # B improved
     assert abs(after[1:].mean() - before[1:].mean()) <= 0.005 * abs(before[1:].mean())   # L kept (0.5 %)
+
+
+# ------------------------------------------------------------------- protected LCEPS (issue 5)
+def _local_space(admissible=None):
+    """A LocalSpace of 3 classifiers, m = 2 rows of n1 = 4: classifier 0 keeps one direction,
+    1 all four (identity), 2 none."""
+    from ceps_tuner.protected import LocalSpace
+    v = np.array([[1.0], [1.0], [0.0], [1.0]]) / math.sqrt(3.0)
+    weights = np.repeat([1.0, 1.0, 0.0], 8)
+    return LocalSpace(weights=weights, bases={0: v, 1: np.eye(4)}, block=(2, 4), admissible=admissible)
+
+
+def test_pooled_variance_known_answer_and_only_for_proper_subspaces():
+    space = _local_space()
+    var = np.arange(1.0, 25.0) * 1e-3
+    out = space.pool_variance(var.copy(), sigma2_noise=1e-4)
+    # classifier 0, row r: (sum of its 4 variances - 4 noise) / 1 kept direction + noise
+    for r in range(2):
+        row = slice(4 * r, 4 * r + 4)
+        np.testing.assert_allclose(out[row], var[row].sum() - 4e-4 + 1e-4, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(out[8:], var[8:])       # all directions kept / not in the space
+
+
+def test_pooled_variance_keeps_the_sampling_variance_of_projected_samples():
+    # Samples mu + P d, d ~ N(0, sigma2): CEM's per-coordinate fit gives sigma2 x leverage (here 1/3
+    # and 0 on the kept direction's coordinates of classifier 0); pooled, it is sigma2 again.
+    from ceps_tuner.cem import Distribution
+    space, sigma2 = _local_space(), 0.04
+    rng = np.random.default_rng(41)
+    d = space.project(rng.normal(0.0, math.sqrt(sigma2), (20000, 24)))
+    dist = Distribution(np.zeros(24), np.full(24, sigma2))
+    costs = rng.permutation(20000).astype(float)        # no signal: the elites are a random half
+    plain = weighted_update(dist, d, costs, 0.5, 0.0, w=space.weights)
+    pooled = weighted_update(dist, d, costs, 0.5, 0.0, w=space.weights,
+                             pool=space.pool_variance)
+    assert plain.var[:8].mean() == pytest.approx(sigma2 / 4, rel=0.05)   # r / n1 = 1/4 on average
+    np.testing.assert_allclose(pooled.var[:8], sigma2, rtol=0.05)
+    np.testing.assert_array_equal(pooled.var[8:], plain.var[8:])
+    np.testing.assert_array_equal(pooled.mean, plain.mean)
+    assert (pooled.var[16:] == sigma2).all()                          # w = 0: untouched
+
+
+def test_reference_admissible_known_answers():
+    from ceps_tuner.protected import reference_admissible
+    base = np.array([-0.01, -0.006])                      # mean -0.008
+    assert reference_admissible(base, base)
+    assert reference_admissible(base - 1.0, base)          # improvements always are
+    assert reference_admissible(base + 0.7e-4, base, 0.01)     # + 0.875 % of |mean|
+    assert not reference_admissible(base + 0.9e-4, base, 0.01)   # + 1.125 %
+    assert not reference_admissible([math.nan, 0.0], base)
+
+
+def test_lceps_guard_restores_the_last_admissible_mean_and_keeps_the_best_evaluated():
+    # Cost |theta - 1|^2 pulls theta[0] to 1, but a mean with theta[0] > 0.5 is not admissible.
+    from ceps_tuner.protected import LocalSpace
+    seen = []
+
+    def cost(thetas):
+        return ((thetas - 1.0) ** 2).sum(axis=1)
+
+    def evaluate(thetas, targets):
+        seen.append(np.array(thetas))
+        return cost(thetas)[:, None]
+
+    def matched(mean, target):
+        return LocalSpace(weights=np.ones(4), bases={0: np.eye(4)}, block=(1, 4), episodes=3,
+                          admissible=bool(mean[0] <= 0.5))
+
+    res = LCEPS(np.array([0.4, 0.0, 0.0, 0.0]), TARGETS3[:1],
+                CEMSettings(n_samples=20, elite_fraction=0.25, sigma2_init=0.5, sigma2_noise=1e-3),
+                SearchSettings(max_iterations=30)).run(evaluate, matched, np.random.default_rng(42))
+    assert res.reverted > 0
+    assert res.theta[0] <= 0.5                              # the returned mean is admissible
+    assert (res.theta[1:] > 0.3).all()                      # the unconstrained ones moved on to 1
+    means = np.array([batch[-1] for batch in seen])           # row N: the evaluated mean mu_k
+    assert (means[:, 0] <= 0.5).all()                         # every evaluated mean was admissible
+    assert res.total_episodes == 30 * (21 + 3) + 3            # + the final mean's check
+    assert res.best_cost == np.concatenate([cost(b) for b in seen]).min()
+    assert cost(res.best_theta[None])[0] == res.best_cost
+    assert 0 <= res.best_iteration < 30
+    back = SearchResult.from_dict(json.loads(json.dumps(res.to_dict())))
+    np.testing.assert_array_equal(back.best_theta, res.best_theta)
+    assert (back.best_cost, back.best_iteration, back.reverted) == (res.best_cost, res.best_iteration,
+                                                                   res.reverted)
+
+
+def test_lceps_over_several_targets_keeps_no_best_sample():
+    evaluate, matched, dim = block_problem(np.array([[1.0] * BLOCK, [-1.0] * BLOCK]))
+    res = LCEPS(np.zeros(dim), TARGETS3[:2], CEMSettings(n_samples=10),
+                SearchSettings(max_iterations=4)).run(evaluate, matched, np.random.default_rng(43))
+    assert res.best_theta is None and math.isnan(res.best_cost) and res.reverted == 0
+
+
+def test_policy_evaluator_admissible_checks_the_reference_episodes():
+    from pathlib import Path
+    from arm_sim import ArmParams, make_target_sets
+    from ceps_tuner.tuning import PolicyEvaluator
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(Path(__file__).resolve().parent.parent / "policies" / "pi_dagger.npz")
+    sets = make_target_sets(ArmParams())
+    L, B = sets["L"][::5], sets["B"]
+    theta0 = pol.get_param_vector().copy()
+    ev = PolicyEvaluator(pol, weighting="protected", reference_targets=L)
+    assert ev.admissible(theta0)
+    space = ev.matched(theta0, B)
+    assert space.admissible is True
+    np.testing.assert_array_equal(space.reference_costs, ev.reference_baseline)
+    broken = theta0 + np.random.default_rng(44).normal(0.0, 0.3, theta0.size)
+    assert not ev.admissible(broken)
+    assert ev.matched(broken, B).admissible is False
+    off = PolicyEvaluator(pol, weighting="protected", reference_targets=L, reference_tolerance=None)
+    assert off.admissible(broken) and off.matched(theta0, B).admissible is None
+
+
+def test_tune_returns_the_best_sample_only_when_cheaper_and_admissible(monkeypatch):
+    from pathlib import Path
+    from arm_sim import ArmParams, make_target_sets
+    from ceps_tuner.tuning import PolicyEvaluator, tune
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(Path(__file__).resolve().parent.parent / "policies" / "pi_dagger.npz")
+    sets = make_target_sets(ArmParams())
+    L, B = sets["L"][::10], sets["B"][None]
+    kw = dict(iterations=3, cem=CEMSettings(n_samples=10, sigma2_init=0.1, elite_fraction=0.2,
+                                            sigma2_noise=1e-6),
+              weighting="protected", reference_targets=L, goal_weight=0.2)
+    theta, res = tune(pol, "lceps", B, np.random.default_rng(7), **kw)
+    mean_cost = PolicyEvaluator(pol, goal_weight=0.2).evaluate(res.theta[None], B)[0, 0]
+    expected = res.best_theta if res.best_cost < mean_cost else res.theta
+    np.testing.assert_array_equal(theta, expected)
+    # the run itself is the same whatever is returned; without it, or inadmissible, the mean
+    theta_off, res_off = tune(pol, "lceps", B, np.random.default_rng(7), keep_best=False, **kw)
+    np.testing.assert_array_equal(res_off.theta, res.theta)
+    np.testing.assert_array_equal(theta_off, res.theta)
+    monkeypatch.setattr(PolicyEvaluator, "admissible", lambda self, theta: False)
+    theta_bad, _ = tune(pol, "lceps", B, np.random.default_rng(7), **kw)
+    np.testing.assert_array_equal(theta_bad, res.theta)
+    # the episodes: each iteration's N + 1 and 1 + |L| (the first also gives L's baseline), the final
+    # mean's check, and the mean's cost (+ the best's check when it is tried)
+    per_iteration = 3 * (11 + 1 + len(L))
+    assert res_off.total_episodes == per_iteration + 1 + len(L)
+    assert res.total_episodes in (res_off.total_episodes + 1, res_off.total_episodes + 1 + len(L))
+
+
+def test_lceps_in_a_subspace_keeps_its_exploration_without_signal():
+    # One block of n1 = 4 weights with one kept direction and costs that carry no signal: the
+    # per-direction refit keeps sigma2 (per coordinate it would shrink by ~1/4 every iteration).
+    from ceps_tuner.protected import LocalSpace
+    v = np.array([[1.0], [2.0], [0.0], [-1.0]]) / math.sqrt(6.0)
+    space = LocalSpace(weights=np.ones(4), bases={0: v}, block=(1, 4))
+    noise = np.random.default_rng(45)
+    res = LCEPS(np.zeros(4), TARGETS3[:1], CEMSettings(n_samples=400, elite_fraction=0.5,
+                                                       sigma2_init=0.04, sigma2_noise=0.0),
+                SearchSettings(max_iterations=4, evaluate_mean=False)).run(
+        lambda thetas, targets: noise.normal(size=(thetas.shape[0], 1)), lambda mean, target: space,
+        np.random.default_rng(46))
+    np.testing.assert_allclose(res.var, 0.04, rtol=0.25)
+    np.testing.assert_allclose(res.theta - (res.theta @ v) * v[:, 0], 0.0, atol=1e-12)   # in span(v)
