@@ -231,9 +231,10 @@ class EpisodeBagWriter:
         self._writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
         self._writer.set_custom_data("adaptive_reach.info", json.dumps(self._info, sort_keys=True))
         self._writer.open()
-        self._conns = {topic: self._writer.add_connection(topic, msgtype, msgdef=_definition(msgtype)[0],
-                                                          rihs01=_definition(msgtype)[1])
-                       for topic, msgtype in TOPICS.items()}
+        self._conns = {}
+        for topic, msgtype in TOPICS.items():
+            msgdef, rihs01 = _definition(msgtype)
+            self._conns[topic] = self._writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01)
         self._flush_every = max(1, int(flush_every))
         self.fsync = bool(fsync)
         self._since_flush = 0

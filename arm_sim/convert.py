@@ -24,7 +24,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
-from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
+from adaptive_reach.msg import ArmState, EpisodeResult
 
 from . import cdr
 from .bags import EpisodeSummary
@@ -131,18 +131,6 @@ def command_cdr(stamp_ns: int, u, controller: str, policy_version: int = 0, epis
                 step: int = 0) -> bytes:
     """The CDR of a MuscleCommand (what the controllers publish at every step)."""
     return cdr.encode_muscle_command(stamp_ns, u, controller, policy_version, episode_id, step)
-
-
-def command_msg(stamp, u, controller: str, policy_version: int = 0, episode_id: int = 0,
-                step: int = 0) -> MuscleCommand:
-    msg = MuscleCommand()
-    msg.header.stamp = stamp
-    msg.excitation = [float(v) for v in np.asarray(u, dtype=float).reshape(-1)]
-    msg.controller = controller
-    msg.policy_version = int(policy_version)
-    msg.episode_id = int(episode_id)
-    msg.step = int(step)
-    return msg
 
 
 def result_msg(s: EpisodeSummary) -> EpisodeResult:

@@ -65,7 +65,7 @@ from typing import Optional
 import numpy as np
 import scipy.linalg
 
-__all__ = ["LocalSpace", "episode_data", "gram_matrices", "protected_space", "PROTECTED_RATIO",
+__all__ = ["LocalSpace", "gram_matrices", "protected_space", "PROTECTED_RATIO",
            "REFERENCE_TOLERANCE", "reference_admissible"]
 
 #: The default eigenvalue threshold: a kept direction changes the target's commands at least this many
@@ -151,36 +151,18 @@ class LocalSpace:
         return var
 
 
-def episode_data(policy, theta: np.ndarray, targets: np.ndarray, params=None) -> tuple[list, np.ndarray]:
-    """(inputs, J): the inputs X (K_b + 1, n) at every state of theta's closed-loop episode to each
-    target b (as XCSFPolicy.episode_inputs) and each episode's cost J (M,), from one recorded rollout
-    on the plant params (default the policy's)."""
-    from arm_sim import rollout
-    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
-    res = rollout(params or policy.params, policy.with_samples(np.asarray(theta, dtype=float)[None, :],
-                                                     np.zeros(len(targets), dtype=np.int64)),
-                  targets, record=True)
-    tr = res.trajectories
-    inputs = []
-    for b in range(len(targets)):
-        k = int(res.steps[b])
-        inputs.append(policy.features(tr.q[b, :k + 1], tr.qd[b, :k + 1],
-                                      np.broadcast_to(targets[b], (k + 1, 2))))
-    return inputs, np.asarray(res.J, dtype=float)
-
-
 def gram_matrices(policy, theta: np.ndarray, targets: np.ndarray,
                   inputs: Optional[list] = None) -> tuple[np.ndarray, np.ndarray]:
     """(G (na, n1, n1), states (na,)): sum over theta's episodes to targets of a_i^2 z_i z_i^T per
     classifier, and the number of states each classifier matched. inputs: those episodes' inputs
-    (:func:`episode_data`) when already run."""
+    (XCSFPolicy.episode_data) when already run."""
     model = policy.model
     na, n1 = model.n_active, model.n_in + 1
     fit, centre = np.asarray(model.fitness), np.asarray(model.centre)
     G = np.zeros((na, n1, n1))
     hits = np.zeros(na, dtype=np.int64)
     if inputs is None:
-        inputs = episode_data(policy, theta, targets)[0]
+        inputs = policy.episode_inputs(theta, targets)
     for x in inputs:
         match = model.match(x)
         fm = match * fit
@@ -209,10 +191,10 @@ def protected_space(policy, theta: np.ndarray, target: np.ndarray, reference_tar
     model = policy.model
     m, n1 = model.n_out, model.n_in + 1
     target = np.asarray(target, dtype=float).reshape(1, 2)
-    x_tgt, j_tgt = episode_data(policy, theta, target, params)
+    x_tgt, j_tgt = policy.episode_data(theta, target, params)
     g_tgt, h_tgt = gram_matrices(policy, theta, target, x_tgt)
     ref = np.asarray(reference_targets, dtype=float).reshape(-1, 2)
-    x_ref, j_ref = episode_data(policy, theta, ref, params)
+    x_ref, j_ref = policy.episode_data(theta, ref, params)
     g_ref, h_ref = gram_matrices(policy, theta, ref, x_ref)
     g_ref /= len(ref)
     bases = {}

@@ -113,7 +113,7 @@ class RosClient:
 
     def command(self, u, controller: str = "cli", policy_version: int = 0, episode_id: int = 0,
                 step: int = 0):
-        self.command_pub.publish(self.convert.command_msg(self.node.get_clock().now().to_msg(), u,
+        self.command_pub.publish(self.convert.command_cdr(self.node.get_clock().now().nanoseconds, u,
                                                           controller, policy_version, episode_id, step))
 
     def lockstep_episode(self, target, commands: np.ndarray, controller: str = "open_loop",

@@ -181,9 +181,15 @@ class XCSFPolicy:
         return policy
 
     def episode_inputs(self, theta: np.ndarray, targets: np.ndarray, params: Optional[ArmParams] = None) -> list:
-        """The inputs X (K_b + 1, 6) at every state of theta's closed-loop episode to each target b
-        (one recorded, batched rollout on the plant model, params or the policy's): what LCEPS
-        matches classifiers on."""
+        """The inputs X (K_b + 1, 6) at every state of theta's closed-loop episode to each target b:
+        what LCEPS matches classifiers on (episode_data without the costs)."""
+        return self.episode_data(theta, targets, params)[0]
+
+    def episode_data(self, theta: np.ndarray, targets: np.ndarray,
+                     params: Optional[ArmParams] = None) -> tuple[list, np.ndarray]:
+        """(inputs, J): the inputs X (K_b + 1, 6) at every state of theta's closed-loop episode to each
+        target b and each episode's cost J (M,), from one recorded, batched rollout on the plant model
+        (params or the policy's)."""
         from arm_sim import rollout
         targets = np.asarray(targets, dtype=float).reshape(-1, 2)
         res = rollout(params or self.params, self.with_samples(np.asarray(theta, dtype=float)[None, :],
@@ -194,7 +200,7 @@ class XCSFPolicy:
         for b in range(len(targets)):
             k = int(res.steps[b])
             out.append(self.features(tr.q[b, :k + 1], tr.qd[b, :k + 1], np.broadcast_to(targets[b], (k + 1, 2))))
-        return out
+        return out, np.asarray(res.J, dtype=float)
 
     # ---- parameters (CEPS) ----
     def get_param_vector(self) -> np.ndarray:
