@@ -37,6 +37,10 @@ class PlantState(NamedTuple):
 
     def take(self, rows) -> "PlantState":
         """The sub-batch at ``rows`` (an index array or a boolean mask)."""
+        if isinstance(rows, np.ndarray):
+            # np.take: a few times faster than fancy or boolean indexing of (B, 2) and (B, 6) rows.
+            idx = np.flatnonzero(rows) if rows.dtype == bool else rows
+            return PlantState(*(np.take(x, idx, axis=0) for x in self))
         return PlantState(self.q[rows], self.qd[rows], self.a[rows])
 
     def copy(self) -> "PlantState":
@@ -48,10 +52,14 @@ class PlantState(NamedTuple):
 # ---------------------------------------------------------------------------------------------------
 def hand_position(p: ArmParams, q: np.ndarray) -> np.ndarray:
     """Hand position (B, 2) in m from joint angles q (B, 2)."""
+    return np.stack(hand_xy(p, q), axis=-1)
+
+
+def hand_xy(p: ArmParams, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """hand_position as two columns (x (B,), y (B,)), for callers that work column by column."""
     q = np.asarray(q, dtype=float)
     q1, q12 = q[..., 0], q[..., 0] + q[..., 1]
-    return np.stack([p.l1 * np.cos(q1) + p.l2 * np.cos(q12),
-                     p.l1 * np.sin(q1) + p.l2 * np.sin(q12)], axis=-1)
+    return p.l1 * np.cos(q1) + p.l2 * np.cos(q12), p.l1 * np.sin(q1) + p.l2 * np.sin(q12)
 
 
 def elbow_position(p: ArmParams, q: np.ndarray) -> np.ndarray:
@@ -80,6 +88,17 @@ def hand_velocity(p: ArmParams, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
     w1, w12 = qd[..., 0], qd[..., 0] + qd[..., 1]
     return np.stack([-p.l1 * np.sin(q1) * w1 - p.l2 * np.sin(q12) * w12,
                      p.l1 * np.cos(q1) * w1 + p.l2 * np.cos(q12) * w12], axis=-1)
+
+
+def hand_kinematics(p: ArmParams, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(x, y, vx, vy), each (B,): hand_position and hand_velocity, bit for bit, from one evaluation
+    of the sines and cosines (they dominate the cost of the goal test)."""
+    q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+    q1, q12 = q[..., 0], q[..., 0] + q[..., 1]
+    w1, w12 = qd[..., 0], qd[..., 0] + qd[..., 1]
+    c1, s1, c12, s12 = np.cos(q1), np.sin(q1), np.cos(q12), np.sin(q12)
+    return (p.l1 * c1 + p.l2 * c12, p.l1 * s1 + p.l2 * s12,
+            -p.l1 * s1 * w1 - p.l2 * s12 * w12, p.l1 * c1 * w1 + p.l2 * c12 * w12)
 
 
 def _ik_angles(p: ArmParams, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -268,38 +287,72 @@ def control_step(p: ArmParams, state: PlantState, u: np.ndarray) -> PlantState:
     if state.batch == 1:
         return _control_step_single(p, state, u)
     # Linear law: the torque is constant over the period, so the loop needs only the rigid body.
+    # The loop works in place on preallocated columns (a dozen full-batch temporaries per
+    # substep otherwise); every expression is evaluated in the order of _control_step_single.
     k1, k2, k3 = p.inertia_constants
+    k2x2 = 2.0 * k2
     bm = p.damping_array
     b11, b12, b21, b22 = bm[0, 0], bm[0, 1], bm[1, 0], bm[1, 1]
     dt = p.dt
     tau = u @ p.torque_map
-    t1, t2 = tau[:, 0], tau[:, 1]
+    t1, t2 = tau[:, 0].copy(), tau[:, 1].copy()
     q1, q2 = state.q[:, 0].copy(), state.q[:, 1].copy()
     w1, w2 = state.qd[:, 0].copy(), state.qd[:, 1].copy()
     lo1, lo2 = p.q_min
     hi1, hi2 = p.q_max
+    c2, s2, ks, r1, r2, m12, m11, inv_det, a, b = (np.empty_like(q1) for _ in range(10))
+    below, above = np.empty(q1.shape, bool), np.empty(q1.shape, bool)
     for _ in range(p.substeps):
-        c2, s2 = np.cos(q2), np.sin(q2)
-        ks = k2 * s2
-        r1 = t1 + ks * w2 * (2.0 * w1 + w2) - b11 * w1 - b12 * w2
-        r2 = t2 - ks * w1 * w1 - b21 * w1 - b22 * w2
-        m11 = k1 + 2.0 * k2 * c2
-        m12 = k3 + k2 * c2
-        inv_det = dt / (m11 * k3 - m12 * m12)
-        w1 = w1 + (k3 * r1 - m12 * r2) * inv_det
-        w2 = w2 + (m11 * r2 - m12 * r1) * inv_det
-        q1 = q1 + dt * w1
-        q2 = q2 + dt * w2
-        # Joint stops: clamp and zero that joint's velocity.
-        hit1 = (q1 < lo1) | (q1 > hi1)
-        if hit1.any():
-            q1 = np.clip(q1, lo1, hi1)
-            w1 = np.where(hit1, 0.0, w1)
-        hit2 = (q2 < lo2) | (q2 > hi2)
-        if hit2.any():
-            q2 = np.clip(q2, lo2, hi2)
-            w2 = np.where(hit2, 0.0, w2)
-    return PlantState(np.stack([q1, q2], axis=1), np.stack([w1, w2], axis=1), u)
+        np.cos(q2, out=c2)
+        np.sin(q2, out=s2)
+        np.multiply(k2, s2, out=ks)
+        # r1 = t1 + ks * w2 * (2.0 * w1 + w2) - b11 * w1 - b12 * w2
+        np.multiply(2.0, w1, out=a)
+        a += w2
+        np.multiply(ks, w2, out=r1)
+        r1 *= a
+        r1 += t1
+        r1 -= np.multiply(b11, w1, out=a)
+        r1 -= np.multiply(b12, w2, out=a)
+        # r2 = t2 - ks * w1 * w1 - b21 * w1 - b22 * w2
+        np.multiply(ks, w1, out=a)
+        a *= w1
+        np.subtract(t2, a, out=r2)
+        r2 -= np.multiply(b21, w1, out=a)
+        r2 -= np.multiply(b22, w2, out=a)
+        # m11 = k1 + 2 k2 c2, m12 = k3 + k2 c2, inv_det = dt / (m11 k3 - m12 m12)
+        np.multiply(k2x2, c2, out=m11)
+        m11 += k1
+        np.multiply(k2, c2, out=m12)
+        m12 += k3
+        np.multiply(m11, k3, out=inv_det)
+        inv_det -= np.multiply(m12, m12, out=a)
+        np.divide(dt, inv_det, out=inv_det)
+        # w1 += (k3 r1 - m12 r2) inv_det, w2 += (m11 r2 - m12 r1) inv_det
+        np.multiply(k3, r1, out=a)
+        a -= np.multiply(m12, r2, out=b)
+        a *= inv_det
+        w1 += a
+        np.multiply(m11, r2, out=a)
+        a -= np.multiply(m12, r1, out=b)
+        a *= inv_det
+        w2 += a
+        q1 += np.multiply(dt, w1, out=a)
+        q2 += np.multiply(dt, w2, out=a)
+        # Joint stops: clamp and zero that joint's velocity (masked copies: some arm of a large
+        # batch is usually at a stop).
+        for qj, wj, lo, hi in ((q1, w1, lo1, hi1), (q2, w2, lo2, hi2)):
+            np.less(qj, lo, out=below)
+            np.greater(qj, hi, out=above)
+            if below.any():
+                np.copyto(qj, lo, where=below)
+                np.copyto(wj, 0.0, where=below)
+            if above.any():
+                np.copyto(qj, hi, where=above)
+                np.copyto(wj, 0.0, where=above)
+    q, qd = np.empty((q1.shape[0], 2)), np.empty((q1.shape[0], 2))
+    q[:, 0], q[:, 1], qd[:, 0], qd[:, 1] = q1, q2, w1, w2
+    return PlantState(q, qd, u)
 
 
 def _control_step_single(p: ArmParams, state: PlantState, u: np.ndarray) -> PlantState:

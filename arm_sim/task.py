@@ -19,7 +19,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .params import ArmParams
-from .plant import (PlantState, control_step, hand_position, hand_velocity, inverse_kinematics,
+from .plant import (PlantState, control_step, hand_kinematics, hand_position, inverse_kinematics,
                     reachable, start_state)
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
@@ -45,15 +45,26 @@ def goal_excess(p: ArmParams, state: PlantState, target: np.ndarray) -> tuple[np
     gap = max(0, distance - goal_radius) + (goal_radius / goal_speed) * max(0, speed - goal_speed):
     0 exactly in G; a speed excess of goal_speed weighs like a distance excess of goal_radius.
     """
-    pos = hand_position(p, state.q)
-    vel = hand_velocity(p, state.q, state.qd)
-    dist2 = np.sum((pos - target) ** 2, axis=-1)
-    speed2 = np.sum(vel ** 2, axis=-1)
+    x, y, vx, vy = hand_kinematics(p, state.q, state.qd)
+    target = np.asarray(target, dtype=float)
+    dx, dy = x - target[..., 0], y - target[..., 1]
+    dist2 = dx * dx + dy * dy              # = np.sum((pos - target) ** 2, axis=-1), bit for bit
+    speed2 = vx * vx + vy * vy
     inside = (dist2 <= p.goal_radius ** 2) & (speed2 <= p.goal_speed ** 2)
     dist, speed = np.sqrt(dist2), np.sqrt(speed2)
     gap = (np.maximum(dist - p.goal_radius, 0.0)
            + (p.goal_radius / p.goal_speed) * np.maximum(speed - p.goal_speed, 0.0))
     return inside, np.where(inside, 0.0, gap)
+
+
+def _squared_norms(u: np.ndarray) -> np.ndarray:
+    """sum_j u[:, j]^2 (B,), summed column after column: the order of np.sum(u * u, axis=1) on a
+    (B, 6) array, in a quarter of its time."""
+    uu = u * u
+    out = uu[:, 0] + uu[:, 1]
+    for j in range(2, uu.shape[1]):
+        out += uu[:, j]
+    return out
 
 
 def check_targets(p: ArmParams, targets: np.ndarray) -> np.ndarray:
@@ -193,7 +204,8 @@ def rollout(p: ArmParams, policy: Policy, targets: np.ndarray, start: Optional[P
         raise ValueError(f"start state batch {start.batch} does not match {n} targets")
     k_max = p.max_steps if max_steps is None else int(max_steps)
     dt_c, gamma = p.dt_control, p.gamma
-    state = start.copy()
+    sub = start.copy()
+    q_end = sub.q.copy()
     J = np.zeros(n)
     effort = np.zeros(n)
     steps = np.full(n, k_max, dtype=int)
@@ -204,36 +216,46 @@ def rollout(p: ArmParams, policy: Policy, targets: np.ndarray, start: Optional[P
         qd_tr = np.full((n, k_max + 1, 2), np.nan)
         a_tr = np.full((n, k_max + 1, 6), np.nan)
         u_tr = np.full((n, k_max, 6), np.nan)
-        q_tr[:, 0], qd_tr[:, 0], a_tr[:, 0] = state.q, state.qd, state.a
+        q_tr[:, 0], qd_tr[:, 0], a_tr[:, 0] = sub.q, sub.qd, sub.a
+    # The running episodes' rows, targets and sums, kept compact (written back when episodes end).
     rows = np.arange(n)
-    sub = state
+    t_run, J_run, effort_run, gap_run = targets, J.copy(), effort.copy(), gap.copy()
     disc = 1.0
     for k in range(k_max):
         if rows.size == 0:
             break
-        u = np.asarray(policy(sub, targets[rows], rows, k), dtype=float)
+        u = np.asarray(policy(sub, t_run, rows, k), dtype=float)
         if u.shape != (rows.size, 6):
             raise ValueError(f"policy returned shape {u.shape}, expected ({rows.size}, 6)")
-        u = np.clip(np.nan_to_num(u, nan=0.0), 0.0, 1.0)
+        if np.isnan(u).any():
+            u = np.nan_to_num(u, nan=0.0)
+        u = np.clip(u, 0.0, 1.0)
         sub = control_step(p, sub, u)
-        e = np.sum(u * u, axis=1) * dt_c
-        done, g = goal_excess(p, sub, targets[rows])
-        gap[rows] = np.minimum(gap[rows], g)
-        J[rows] += disc * (p.alpha * e - p.beta * done)
-        effort[rows] += e
+        e = _squared_norms(u)
+        e *= dt_c
+        done, g = goal_excess(p, sub, t_run)
+        np.minimum(gap_run, g, out=gap_run)
+        J_run += disc * (p.alpha * e - p.beta * done)
+        effort_run += e
         if record:
             u_tr[rows, k] = u
             q_tr[rows, k + 1], qd_tr[rows, k + 1], a_tr[rows, k + 1] = sub.q, sub.qd, sub.a
-        state.q[rows], state.qd[rows], state.a[rows] = sub.q, sub.qd, sub.a
         if done.any():
-            finished = rows[done]
+            ended = np.flatnonzero(done)
+            finished = rows[ended]
             reached[finished] = True
             steps[finished] = k + 1
-            keep = ~done
+            J[finished], effort[finished], gap[finished] = J_run[ended], effort_run[ended], gap_run[ended]
+            q_end[finished] = np.take(sub.q, ended, axis=0)
+            keep = np.flatnonzero(~done)
             rows = rows[keep]
             sub = sub.take(keep)
+            t_run = np.take(t_run, keep, axis=0)
+            J_run, effort_run, gap_run = J_run[keep], effort_run[keep], gap_run[keep]
         disc *= gamma
-    final = np.linalg.norm(hand_position(p, state.q) - targets, axis=1)
+    J[rows], effort[rows], gap[rows] = J_run, effort_run, gap_run
+    q_end[rows] = sub.q
+    final = np.linalg.norm(hand_position(p, q_end) - targets, axis=1)
     traj = None
     if record:
         hand = hand_position(p, q_tr)

@@ -7,9 +7,10 @@ GCEPS iteration is one batched rollout of N + 1 parameter vectors x 94 targets =
 LCEPS iteration is the mean policy's recorded episode (the match) plus N + 1 episodes on one target.
 Baseline, measured in the same run: the same 9,494 episodes with a single shared theta (plain
 rollout, no per-episode parameters), i.e. what per-sample theta costs on top of a policy evaluation.
-The goal (issue 5) is <= 10 s per GCEPS iteration on one core; it was set on a machine where the
-baseline took 8.1 s, so the run also reports the machine-independent form, GCEPS <= 10 / 8.1 = 1.23 x
-the baseline of the same run. With --repeat R the baseline and the GCEPS iterations are measured R
+The first goal (issue 5) was <= 10 s per GCEPS iteration on one core; it was set on a machine where
+the baseline took 8.1 s, so the run also reports the machine-independent form, GCEPS <= 10 / 8.1 = 1.23 x
+the baseline of the same run. The budget goal: the paper's experiment 3 (100 GCEPS iterations) in
+<= 5 min, i.e. <= 3 s per iteration. With --repeat R the baseline and the GCEPS iterations are measured R
 times, interleaved, and the fastest of each is reported (another job on the machine only slows a run).
 Run: python benchmarks/bench_ceps_tuning.py [--samples N] [--iterations K] [--repeat R] [--policy FILE]
 """
@@ -82,6 +83,8 @@ def main():
           f"{'met' if g <= 10 else 'NOT met'} ({g:.2f} s)")
     print(f"machine-independent form (the goal's machine: baseline 8.1 s, so <= 1.23 x baseline): "
           f"{'met' if g / base <= 10 / 8.1 else 'NOT met'} ({g / base:.2f} x baseline {base:.2f} s)")
+    print(f"budget goal: experiment 3 (100 GCEPS iterations) in <= 5 min: "
+          f"{'met' if 100 * g <= 300 else 'NOT met'} ({100 * g / 60:.1f} min)")
     print("wall time of the paper's budgets at these rates (the paper ran 230 min of tuning):")
     print(_common.table([("GCEPS, 100 iterations over T", f"{100 * g / 60:.1f}"),
                          ("LCEPS, one sweep of T (94 iterations)", f"{94 * lt / 60:.1f}"),

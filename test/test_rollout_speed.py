@@ -1,10 +1,11 @@
 """The fast per-sample-theta path (CEPS batches) gives bit-identical results to the plain one.
 
 XCSFPolicy.with_samples matches each episode's states on its target's slice of the population
-(XCSF.fixed_input_index) and reads classifier-major weights (XCSF.params_by_classifier); these
-tests pin that every number it produces equals, bit for bit, what separate rollouts of each theta
-through the plain policy (XCSF.predict: float32 GEMM matching) and the old per-row-theta path
-(XCSF.predict_with_params without `fixed`) produce.
+(XCSF.fixed_input_index); these tests pin that every number it produces equals, bit for bit, what
+separate rollouts of each theta through the plain policy (XCSF.predict: float32 GEMM matching) and
+the old per-row-theta path (XCSF.predict_with_params without `fixed`) produce. The rollout's numpy
+code (the in-place plant loop, the goal test, the policy inputs) is pinned, bit for bit, to the
+plain expressions it replaced.
 """
 
 import math
@@ -13,7 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from arm_sim import ArmParams, make_target_sets, rollout
+from arm_sim import ArmParams, PlantState, control_step, make_target_sets, rollout
+from arm_sim.plant import hand_kinematics, hand_position, hand_velocity
+from arm_sim.task import _squared_norms, goal_excess
 from ceps_tuner.tuning import PolicyEvaluator, batched_rollouts, evaluate_thetas
 from xcsf_policy.policy import XCSFPolicy
 from xcsf_policy.xcsf import XCSF, XCSFParams
@@ -141,8 +144,10 @@ def test_fixed_input_prediction_equals_the_plain_one(model):
     X1 = rng.uniform(-1.2, 1.2, (500, 6))
     X1[:, :2] = values[g1]
     g2, X2 = _boundary_points(model, values, rng)
-    X = np.vstack([X1, X2])
-    group = np.concatenate([g1, g2])
+    X3 = rng.uniform(30.0, 40.0, (70, 6))  # far from every classifier: blocks keeping no candidate
+    X3[:, :2] = values[0]
+    X = np.vstack([X1, X2, X3])
+    group = np.concatenate([g1, g2, np.zeros(70, dtype=np.int64)])
     group[:7] = -1                      # out of range: matched over the whole population
     group[7:14] = len(values)
     X[14:20, 0] += 1e-12                # not the group's values: the same
@@ -150,9 +155,6 @@ def test_fixed_input_prediction_equals_the_plain_one(model):
     want = model.predict_with_params(X, thetas, sample)
     got = model.predict_with_params(X, thetas, sample, fixed=(index, group))
     np.testing.assert_array_equal(got, want)
-    by_cl = model.params_by_classifier(thetas)
-    np.testing.assert_array_equal(model.predict_with_params(X, by_cl, sample, fixed=(index, group)), want)
-    np.testing.assert_array_equal(model.predict_with_params(X, by_cl, sample), want)
     for s in range(3):                  # and each row's theta is the plain prediction's
         m2 = XCSF.from_dict(model.to_dict())
         m2.set_param_vector(thetas[s])
@@ -181,3 +183,95 @@ def test_fixed_index_is_checked_against_the_population(model):
         model.fixed_input_index(np.zeros((2, 6)))
     with pytest.raises(ValueError, match="thetas"):
         model.predict_with_params(X, theta.reshape(1, 1, -1), np.zeros(3, dtype=np.int64))
+
+
+def _control_step_plain(p, state, u):
+    """The batched linear-law control step as written before it worked in place."""
+    k1, k2, k3 = p.inertia_constants
+    bm = p.damping_array
+    b11, b12, b21, b22 = bm[0, 0], bm[0, 1], bm[1, 0], bm[1, 1]
+    dt = p.dt
+    u = np.clip(u, 0.0, 1.0)
+    tau = u @ p.torque_map
+    t1, t2 = tau[:, 0], tau[:, 1]
+    q1, q2 = state.q[:, 0].copy(), state.q[:, 1].copy()
+    w1, w2 = state.qd[:, 0].copy(), state.qd[:, 1].copy()
+    lo1, lo2 = p.q_min
+    hi1, hi2 = p.q_max
+    for _ in range(p.substeps):
+        c2, s2 = np.cos(q2), np.sin(q2)
+        ks = k2 * s2
+        r1 = t1 + ks * w2 * (2.0 * w1 + w2) - b11 * w1 - b12 * w2
+        r2 = t2 - ks * w1 * w1 - b21 * w1 - b22 * w2
+        m11 = k1 + 2.0 * k2 * c2
+        m12 = k3 + k2 * c2
+        inv_det = dt / (m11 * k3 - m12 * m12)
+        w1 = w1 + (k3 * r1 - m12 * r2) * inv_det
+        w2 = w2 + (m11 * r2 - m12 * r1) * inv_det
+        q1 = q1 + dt * w1
+        q2 = q2 + dt * w2
+        hit1 = (q1 < lo1) | (q1 > hi1)
+        if hit1.any():
+            q1 = np.clip(q1, lo1, hi1)
+            w1 = np.where(hit1, 0.0, w1)
+        hit2 = (q2 < lo2) | (q2 > hi2)
+        if hit2.any():
+            q2 = np.clip(q2, lo2, hi2)
+            w2 = np.where(hit2, 0.0, w2)
+    return PlantState(np.stack([q1, q2], axis=1), np.stack([w1, w2], axis=1), u)
+
+
+def _hand_plain(p, q, qd):
+    """Hand position and velocity (B, 2) as hand_position and hand_velocity computed them."""
+    q1, q12 = q[:, 0], q[:, 0] + q[:, 1]
+    w1, w12 = qd[:, 0], qd[:, 0] + qd[:, 1]
+    pos = np.stack([p.l1 * np.cos(q1) + p.l2 * np.cos(q12),
+                    p.l1 * np.sin(q1) + p.l2 * np.sin(q12)], axis=-1)
+    vel = np.stack([-p.l1 * np.sin(q1) * w1 - p.l2 * np.sin(q12) * w12,
+                    p.l1 * np.cos(q1) * w1 + p.l2 * np.cos(q12) * w12], axis=-1)
+    return pos, vel
+
+
+def test_rollout_numpy_code_equals_the_plain_expressions(shipped):
+    rng = np.random.default_rng(21)
+    B = 400
+    lo, hi = P.q_min_array, P.q_max_array
+    q = rng.uniform(lo - 0.05, hi + 0.05, (B, 2))       # some arms start beyond a joint stop
+    s = PlantState(q, rng.normal(0.0, 3.0, (B, 2)), np.zeros((B, 6)))
+    u = rng.uniform(-0.2, 1.2, (B, 6)) * (rng.random((B, 6)) < 0.8)
+    for _ in range(10):
+        fast, plain = control_step(P, s, u), _control_step_plain(P, s, u)
+        for a, b in zip(fast, plain):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(np.signbit(a), np.signbit(b))
+        s = fast
+    pos, vel = _hand_plain(P, s.q, s.qd)
+    x, y, vx, vy = hand_kinematics(P, s.q, s.qd)
+    np.testing.assert_array_equal(np.stack([x, y], axis=-1), pos)
+    np.testing.assert_array_equal(np.stack([vx, vy], axis=-1), vel)
+    np.testing.assert_array_equal(hand_position(P, s.q), pos)
+    np.testing.assert_array_equal(hand_velocity(P, s.q, s.qd), vel)
+    target = pos + rng.normal(0.0, 0.02, (B, 2)) * (rng.random((B, 1)) < 0.5)
+    still = PlantState(s.q, s.qd * (rng.random((B, 1)) < 0.5), s.a)   # some arms in the goal
+    vel = _hand_plain(P, still.q, still.qd)[1]
+    dist2 = np.sum((pos - target) ** 2, axis=-1)
+    speed2 = np.sum(vel ** 2, axis=-1)
+    inside = (dist2 <= P.goal_radius ** 2) & (speed2 <= P.goal_speed ** 2)
+    gap = (np.maximum(np.sqrt(dist2) - P.goal_radius, 0.0)
+           + (P.goal_radius / P.goal_speed) * np.maximum(np.sqrt(speed2) - P.goal_speed, 0.0))
+    done, g = goal_excess(P, still, target)
+    assert inside.any() and not inside.all()
+    np.testing.assert_array_equal(done, inside)
+    np.testing.assert_array_equal(g, np.where(inside, 0.0, gap))
+    for n in (1, 2, 7, B):
+        np.testing.assert_array_equal(_squared_norms(u[:n]), np.sum(u[:n] * u[:n], axis=1))
+    f = shipped.features
+    want = np.empty((B, 6))
+    want[:, 0:2] = (target - f.centre) / f.half
+    want[:, 2:4] = (pos - f.centre) / f.half
+    want[:, 4:6] = s.qd / f.settings.velocity_bound
+    np.testing.assert_array_equal(f(s.q, s.qd, target), want)
+    keep = rng.random(B) < 0.7
+    for rows in (keep, np.flatnonzero(keep), slice(3, 9)):
+        for a, b in zip(s.take(rows), (s.q[rows], s.qd[rows], s.a[rows])):
+            np.testing.assert_array_equal(a, b)

@@ -369,7 +369,7 @@ def _row_workspace(n, nq, na):
 @njit(cache=True, inline='always')
 def _fitness_norm(idx, cnt, fitness):
     """(plain, norm) of a match set of cnt > 0: the prediction's divisor sum_i F_i, or (if every
-    matched fitness is 0) cnt with plain weights. Shared by both _weighted_prediction layouts."""
+    matched fitness is 0) cnt with plain weights."""
     fsum = 0.0
     for q in range(cnt):
         fsum += fitness[idx[q]]
@@ -409,40 +409,6 @@ def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
         out[k] /= norm
 
 
-@njit(cache=True, inline='always')
-def _weighted_prediction_c(x, idx, cnt, centre, Wc, s, fitness, out, z, p, dims):
-    """_weighted_prediction with the weights classifier-major and transposed: Wc (na, S, n1 m),
-    Wc[i, s, j m + k] = W_i[k, j] of sample s. Each output's sums run in the same order as in
-    _weighted_prediction (so the result is the same), the m outputs side by side (the loops
-    over k vectorise). p (m,) is scratch.
-    """
-    n = len(dims[0])
-    m = len(dims[1])
-    n1 = n + 1
-    for k in range(m):
-        out[k] = 0.0
-    if cnt == 0:
-        return
-    plain, norm = _fitness_norm(idx, cnt, fitness)
-    z[0] = 1.0
-    for q in range(cnt):
-        i = idx[q]
-        f = 1.0 if plain else fitness[i]
-        for j in range(n):
-            z[j + 1] = x[j] - centre[i, j]
-        Wi = Wc[i, s]
-        for k in range(m):
-            p[k] = 0.0
-        for j in range(n1):
-            zj = z[j]
-            for k in range(m):
-                p[k] += Wi[j * m + k] * zj
-        for k in range(m):
-            out[k] += f * p[k]
-    for k in range(m):
-        out[k] /= norm
-
-
 @njit(cache=True)
 def predict_kernel(X, G, use_gemm, pop_cond, W, fitness, na, thr, out, dims):
     """Fitness-weighted prediction for each row of X (B, n) into out (B, m); W (N, m, n1)."""
@@ -473,8 +439,20 @@ def predict_params_kernel(X, G, use_gemm, sample_index, thetas, pop_cond, fitnes
 # trusted and d^2 is recomputed directly: as BAND_RTOL, ~1e5 x the rounding-error bound of the form
 # and of the direct formula, times the bound on their terms (XCSF.fixed_input_index).
 SLICE_RTOL = 2e-11
-# Rows per block of predict_params_fixed_kernel (they share one candidate selection).
+# Most rows per block of predict_params_fixed_kernel (they share one candidate selection): blocks
+# of fewer rows have smaller bounding boxes, so fewer candidates per row, but more selections
+# (measured on GCEPS batches, 101 rows per group: 16 to 128 rows within 10 %, 64 the fastest).
 FIXED_BLOCK = 64
+
+
+@njit(cache=True, inline='always')
+def _reserve(buf, used, need):
+    """buf, or a larger copy of its first used entries, with room for need more."""
+    if used + need <= buf.shape[0]:
+        return buf
+    grown = np.empty(2 * buf.shape[0] + need, buf.dtype)
+    grown[:used] = buf[:used]
+    return grown
 
 
 @njit(cache=True, inline='always')
@@ -497,140 +475,173 @@ def free_features(x, phi, dims, fdims):
 
 
 @njit(cache=True, inline='always')
-def slice_select(x, f, r2, cnt, cand, band, centre, affine, thr, idx, dx, dims):
-    """Matched classifiers among cnt candidates cand[:cnt] (ascending) into idx; the count.
+def block_candidates(X, rows, e0, e1, box, coef, band, cand, ws, dims, fdims):
+    """Copy the candidates e0 <= e < e1 whose box (box[2a, e], box[2a+1, e]: lower and upper
+    bound of free input a) meets the bounding box of the rows X[rows] into the block arrays of
+    ws = (inside, sel, bcoef (., nc), bband (2, .), bcand, ylo, yhi); returns their count."""
+    n = len(dims[0])
+    nf = len(fdims)
+    nc = coef.shape[1]
+    inside, sel, bcoef, bband, bcand, ylo, yhi = ws
+    for a in range(n - nf):
+        ylo[a] = X[rows[0], nf + a]
+        yhi[a] = ylo[a]
+    for u in range(1, rows.shape[0]):
+        for a in range(n - nf):
+            v = X[rows[u], nf + a]
+            ylo[a] = min(ylo[a], v)
+            yhi[a] = max(yhi[a], v)
+    for e in range(e0, e1):  # branch-free: the loop vectorises
+        ok = True
+        for a in range(n - nf):
+            ok &= box[2 * a, e] <= yhi[a]
+            ok &= box[2 * a + 1, e] >= ylo[a]
+        inside[e - e0] = ok
+    nsel = 0
+    for e in range(e0, e1):
+        sel[nsel] = e
+        nsel += inside[e - e0]
+    for q in range(nsel):
+        e = sel[q]
+        for k in range(nc):
+            bcoef[q, k] = coef[e, k]
+        bband[0, q] = band[e, 0]
+        bband[1, q] = band[e, 1]
+        bcand[q] = cand[e]
+    return nsel
 
-    f[e] is the expanded form of candidate e's d^2 on the slice at x (see fixed_input_index),
-    band[e, 0] + band[e, 1] |x[nf:]|^2 (r2) bounds its rounding error and that of the direct
-    formula: values within that band of thr are recomputed directly (d2_direct), so the result
-    is that of the direct formula.
+
+@njit(cache=True, inline='always')
+def slice_select(x, g, r2, nsel, bcand, bband, centre, affine, thr, idx, near, dx, dims):
+    """Matched classifiers among the nsel candidates bcand[:nsel] (ascending) into idx; the count.
+
+    g[q] = f - thr - band, f the expanded form of candidate q's d^2 on the slice at x (see
+    fixed_input_index), band = bband[0, q] + bband[1, q] |x[nf:]|^2 (r2) a bound on its
+    rounding error and that of the direct formula: values within the band of thr are
+    recomputed directly (d2_direct), so the result is that of the direct formula. The
+    candidates not certainly outside (g <= 0) are listed (near, branch free) before the few of
+    them are looked at.
     """
+    cnt = 0
+    for q in range(nsel):
+        near[cnt] = q
+        cnt += not g[q] > 0.0
     kept = 0
-    for e in range(cnt):
-        d = f[e] - thr
-        bd = band[e, 0] + band[e, 1] * r2
-        if d > bd:  # certainly outside (hot loop)
-            continue
-        i = cand[e]
-        if not d < -bd:
-            if d2_direct(affine, centre, i, x, dx, thr, dims) > thr:  # in the band: recompute
+    for c in range(cnt):
+        q = near[c]
+        if not g[q] < -2.0 * (bband[0, q] + bband[1, q] * r2):  # f - thr within the band
+            if d2_direct(affine, centre, bcand[q], x, dx, thr, dims) > thr:
                 continue
-        idx[kept] = i
+        idx[kept] = bcand[q]
         kept += 1
     return kept
 
 
 @njit(cache=True)
-def predict_params_fixed_kernel(X, order, group, gvals, ptr, cand, coef, band, box, sample_index,
-                                Wc, pop_cond, fitness, na, thr, out, dims, fdims):
-    """predict_params_kernel for rows whose first nf inputs are fixed per group, with the
-    weights classifier-major (Wc (na, S, n1 m), see _weighted_prediction_c).
+def predict_params_fixed_kernel(X, group, gvals, ptr, cand, coef, band, box, sample_index,
+                                thetas, pop_cond, fitness, na, thr, out, dims, fdims):
+    """predict_params_kernel for rows whose first nf inputs are fixed per group.
 
-    Rows are visited in the given order, in blocks of up to FIXED_BLOCK consecutive rows of one
-    group g whose first nf inputs equal gvals[g] exactly. A block keeps those of the group's
-    candidates e in ptr[g]:ptr[g+1] (classifier cand[e], ascending) whose box (box[e]: lower
-    and upper bound of each free input over the matching region's slice, conservative) meets
-    the block's bounding box; one small GEMM gives the expanded forms (coef[e] (nc,), the
-    coefficients of free_features) of every (row, kept candidate), and slice_select matches each
-    row exactly. Any other row (inputs differ from its group's values, or group out of range)
-    is matched on the full float64 expanded form (select_matching). Returns the number of such
-    rows.
+    Matching goes group by group: the rows of group g whose first nf inputs equal gvals[g]
+    exactly, sorted by their first free input, are split into blocks of at most FIXED_BLOCK
+    rows. A block keeps those of the group's candidates e in ptr[g]:ptr[g+1] (classifier
+    cand[e], ascending) whose box (see block_candidates) meets the block's bounding box; one
+    small GEMM gives d^2 - thr - band of every (row, kept candidate) (coef[e] (nc + 1,): the
+    coefficients of free_features and |y|^2, see fixed_input_index) and slice_select matches
+    each row exactly. Any other row (inputs differ from its group's values, or group out of
+    range) is matched on the full float64 expanded form (select_matching). The predictions
+    are made afterwards, in row order (thetas (S, na m n1) as in predict_params_kernel): the
+    rows of one parameter vector, consecutive in a CEPS batch, then read its weights one after
+    the other (and the matching may visit the rows in any order). Returns the number of rows
+    matched on the full form.
     """
     n = len(dims[0])
     nf = len(fdims)
     ny = n - nf
     ng = gvals.shape[0]
-    nc = coef.shape[1]
-    B = order.shape[0]
+    nc = coef.shape[1] - 1
+    B = X.shape[0]
     ws = _row_workspace(n, pop_cond[2].shape[0], na)
-    idx, dx, phi, d2 = ws
+    idx, dx = ws[0], ws[1]
     centre = pop_cond[0]
     affine = pop_cond[1]
-    z = np.empty(n + 1)
-    p = np.empty(len(dims[1]))
-    sel = np.empty(max(na, 1), np.int64)
-    bcand = np.empty(max(na, 1), np.int64)
-    bband = np.empty((max(na, 1), 2))
-    r2 = np.empty(FIXED_BLOCK)
-    ylo = np.empty(ny)
-    yhi = np.empty(ny)
     nog = np.zeros((1, 1), dtype=np.float32)
-    fallback = 0
-    t = 0
-    while t < B:
-        b = order[t]
+    # Rows by group (a counting sort); the others are matched at once.
+    first = np.zeros(ng + 1, np.int64)
+    own = np.empty(B, np.bool_)
+    for b in range(B):
         g = group[b]
         ok = g >= 0 and g < ng
         if ok:
             for j in range(nf):
                 if X[b, j] != gvals[g, j]:
                     ok = False
-        if not ok:
-            fallback += 1
-            cnt = _row_match(X, b, nog, False, pop_cond, na, thr, ws, dims)
-            _weighted_prediction_c(X[b], idx, cnt, centre, Wc, sample_index[b], fitness, out[b],
-                                   z, p, dims)
-            t += 1
+        own[b] = ok
+        if ok:
+            first[g + 1] += 1
+    for g in range(ng):
+        first[g + 1] += first[g]
+    fill = first[:ng].copy()
+    members = np.empty(first[ng], np.int64)
+    # The match set of row b: midx[mstart[b]:mstart[b] + mcnt[b]], ascending.
+    mstart = np.empty(B, np.int64)
+    mcnt = np.empty(B, np.int64)
+    midx = np.empty(8 * B + na, np.int64)
+    used = 0
+    fallback = 0
+    for b in range(B):
+        if own[b]:
+            members[fill[group[b]]] = b
+            fill[group[b]] += 1
             continue
-        # The block: consecutive rows of group g with its fixed values, and their bounding box.
-        for a in range(ny):
-            ylo[a] = X[b, nf + a]
-            yhi[a] = X[b, nf + a]
-        stop = t + 1
-        while stop < B and stop - t < FIXED_BLOCK:
-            c = order[stop]
-            if group[c] != g:
-                break
-            same = True
-            for j in range(nf):
-                if X[c, j] != gvals[g, j]:
-                    same = False
-            if not same:
-                break
-            for a in range(ny):
-                v = X[c, nf + a]
-                if v < ylo[a]:
-                    ylo[a] = v
-                if v > yhi[a]:
-                    yhi[a] = v
-            stop += 1
-        nsel = 0
-        for e in range(ptr[g], ptr[g + 1]):
-            inside = True
-            for a in range(ny):
-                if box[e, 2 * a] > yhi[a] or box[e, 2 * a + 1] < ylo[a]:
-                    inside = False
-                    break
-            if inside:
-                sel[nsel] = e
-                nsel += 1
-        rows = stop - t
-        if nsel == 0:
+        fallback += 1
+        cnt = _row_match(X, b, nog, False, pop_cond, na, thr, ws, dims)
+        midx = _reserve(midx, used, cnt)
+        midx[used:used + cnt] = idx[:cnt]
+        mstart[b] = used
+        mcnt[b] = cnt
+        used += cnt
+    most = 1
+    for g in range(ng):
+        most = max(most, ptr[g + 1] - ptr[g])
+    bws = (np.empty(most, np.bool_), np.empty(most, np.int64), np.empty((most, nc + 1)),
+           np.empty((2, most)), np.empty(most, np.int64), np.empty(ny), np.empty(ny))
+    bcoef, bband, bcand = bws[2], bws[3], bws[4]
+    near = np.empty(most, np.int64)
+    feats = np.empty((FIXED_BLOCK, nc + 1))
+    r2 = np.empty(FIXED_BLOCK)
+    key = np.empty(max(first[ng], 1))
+    for g in range(ng):
+        nr = first[g + 1] - first[g]
+        if nr == 0:
+            continue
+        rows = members[first[g]:first[g + 1]]
+        for u in range(nr):
+            key[u] = X[rows[u], nf]
+        rows = rows[np.argsort(key[:nr])]  # neighbours in one block: smaller bounding boxes
+        nblocks = (nr + FIXED_BLOCK - 1) // FIXED_BLOCK
+        t = 0
+        for blk in range(1, nblocks + 1):
+            stop = nr * blk // nblocks  # blocks of equal sizes
+            nsel = block_candidates(X, rows[t:stop], ptr[g], ptr[g + 1], box, coef, band, cand,
+                                    bws, dims, fdims)
+            midx = _reserve(midx, used, (stop - t) * nsel)
             for u in range(t, stop):
-                b = order[u]
-                _weighted_prediction_c(X[b], idx, 0, centre, Wc, sample_index[b], fitness,
-                                       out[b], z, p, dims)
+                r2[u - t] = free_features(X[rows[u]], feats[u - t], dims, fdims)
+                feats[u - t, nc] = r2[u - t]
+            G = np.dot(feats[:stop - t], bcoef[:nsel].T)  # (rows, nsel): d^2 - thr - band
+            for u in range(t, stop):
+                b = rows[u]
+                cnt = slice_select(X[b], G[u - t], r2[u - t], nsel, bcand, bband, centre, affine,
+                                   thr, midx[used:], near, dx, dims)
+                mstart[b] = used
+                mcnt[b] = cnt
+                used += cnt
             t = stop
-            continue
-        bcoef = np.empty((nsel, nc))
-        for q in range(nsel):
-            e = sel[q]
-            for k in range(nc):
-                bcoef[q, k] = coef[e, k]
-            bband[q, 0] = band[e, 0]
-            bband[q, 1] = band[e, 1]
-            bcand[q] = cand[e]
-        feats = np.empty((rows, nc))
-        for u in range(rows):
-            r2[u] = free_features(X[order[t + u]], feats[u], dims, fdims)
-        F = np.dot(feats, bcoef.T)  # (rows, nsel) expanded forms
-        for u in range(rows):
-            b = order[t + u]
-            cnt = slice_select(X[b], F[u], r2[u], nsel, bcand, bband, centre, affine, thr, idx,
-                               dx, dims)
-            _weighted_prediction_c(X[b], idx, cnt, centre, Wc, sample_index[b], fitness, out[b],
-                                   z, p, dims)
-        t = stop
+    z = np.empty(n + 1)
+    for b in range(B):
+        _weighted_prediction(X[b], midx[mstart[b]:], mcnt[b], centre, thetas, sample_index[b],
+                             fitness, out[b], z, dims)
     return fallback
 
 

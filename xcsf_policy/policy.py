@@ -25,6 +25,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from arm_sim import ArmParams, PlantState, hand_position
+from arm_sim.plant import hand_xy
 
 from .xcsf import XCSF, XCSFParams
 
@@ -88,11 +89,18 @@ class Features:
         self.half = half + settings.workspace_margin
 
     def __call__(self, q: np.ndarray, qd: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Inputs (B, 6) from joint angles q (B, 2), velocities qd (B, 2) and targets (B, 2)."""
+        """Inputs (B, 6) from joint angles q (B, 2), velocities qd (B, 2) and targets (B, 2).
+
+        Computed column by column: numpy runs an operation on a (B, 2) array broadcast against a
+        (2,) one (or written into x[:, 0:2]) two elements at a time, several times slower."""
         x = np.empty((q.shape[0], 6))
-        x[:, 0:2] = (target - self.centre) / self.half
-        x[:, 2:4] = (hand_position(self.params, q) - self.centre) / self.half
-        x[:, 4:6] = qd / self.settings.velocity_bound
+        target, qd = np.asarray(target, dtype=float), np.asarray(qd, dtype=float)
+        c, h = self.centre, self.half
+        for j, v in enumerate((target[..., 0], target[..., 1]) + hand_xy(self.params, q)):
+            np.subtract(v, c[j % 2], out=x[:, j])
+            x[:, j] /= h[j % 2]
+        np.divide(qd[..., 0], self.settings.velocity_bound, out=x[:, 4])
+        np.divide(qd[..., 1], self.settings.velocity_bound, out=x[:, 5])
         return x
 
 
@@ -134,11 +142,9 @@ class XCSFPolicy:
     def with_samples(self, thetas: np.ndarray, sample_of_episode: np.ndarray) -> Callable:
         """A rollout policy where episode b uses theta = thetas[sample_of_episode[b]] (CEPS batches).
 
-        thetas are copied (classifier-major) when the policy is made."""
+        thetas are copied when the policy is made."""
         model = self.model
-        # Classifier-major weights: the rows of one target (all samples, kept together by the
-        # kernel) then read each classifier's weights of consecutive samples from one block.
-        thetas = model.params_by_classifier(thetas)
+        thetas = np.array(thetas, dtype=np.float64)
         sample_of_episode = np.asarray(sample_of_episode, dtype=np.int64)
         # An episode's target inputs x[:, :2] never change: each distinct target is a group whose
         # classifiers are matched on the target's slice (XCSF.fixed_input_index), the same
@@ -151,7 +157,10 @@ class XCSFPolicy:
             values = cache["values"]
             g = group_of_episode[rows]
             stale = g < 0
-            stale[~stale] = np.any(x[~stale, :2] != values[g[~stale]], axis=1)
+            if values.shape[0]:   # and where the target moved (column by column, see Features)
+                gv = np.take(values, g, axis=0)
+                stale |= x[:, 0] != gv[:, 0]
+                stale |= x[:, 1] != gv[:, 1]
             if cache["index"] is not None and not model.fixed_index_is_current(cache["index"]):
                 cache["index"] = model.fixed_input_index(values)   # the conditions changed
             if stale.any():

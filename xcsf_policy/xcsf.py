@@ -222,9 +222,12 @@ def ellipsoid_contains(outer, inner, theta_m: float = math.exp(-1.0)) -> bool:
 @dataclass(frozen=True)
 class FixedInputIndex:
     """XCSF.fixed_input_index(values): per fixed value g, the candidate classifiers
-    cand[ptr[g]:ptr[g+1]] (ascending), their sliced quadratic forms coef (nnz, nc), rounding
-    bands band (nnz, 2) and the boxes of their slices box (nnz, 2 ny) (lower, upper bound of
-    each free input), for a population of n_active classifiers."""
+    cand[ptr[g]:ptr[g+1]] (ascending), their sliced quadratic forms less the threshold and the
+    rounding band, coef (nnz, nc + 1) (coefficients of (free_features, |y|^2): the form's
+    constant absorbs -thr - band[:, 0], the last column is -band[:, 1]), the rounding bands band
+    (nnz, 2) and the boxes of their slices box (2 ny, nnz) (rows 2a, 2a + 1: lower, upper bound
+    of free input a; candidate-minor, for a vectorised test), for a population of n_active
+    classifiers."""
 
     values: np.ndarray
     ptr: np.ndarray
@@ -541,10 +544,8 @@ class XCSF:
     def predict_with_params(self, X, thetas, sample_index, fixed=None) -> np.ndarray:
         """Prediction (B, m) where row b of X (B, n) uses theta = thetas[sample_index[b]].
 
-        thetas (S, n_params) as laid out by get_param_vector(), or classifier-major
-        (na, S, n1, m) = params_by_classifier(thetas) (what the fixed path reads: pass that to
-        lay the weights out once for many calls); sample_index (B,) ints in [0, S). Matching is
-        done once; only matched (row, classifier) pairs are evaluated.
+        thetas (S, n_params) as laid out by get_param_vector(); sample_index (B,) ints in
+        [0, S). Matching is done once; only matched (row, classifier) pairs are evaluated.
         fixed: optional (FixedInputIndex, group (B,) ints): row b's first nf inputs are the
         index's values[group[b]], and it is matched on that slice's candidates only (a row
         whose inputs differ from its group's values, or whose group is out of range, is matched
@@ -552,21 +553,14 @@ class XCSF:
         """
         X, _ = self._batch(np.atleast_2d(X))
         na = self.n_active
-        size = self.n_out * (self.n_in + 1)
         thetas = np.asarray(thetas, dtype=np.float64)
-        if thetas.ndim == 4 and thetas.shape[0] == na and thetas.shape[2:] == (self.n_in + 1,
-                                                                               self.n_out):
-            Wc = np.ascontiguousarray(thetas).reshape(na, thetas.shape[1], size)
-            thetas = None
-        elif thetas.ndim == 2 and thetas.shape[1] == self.n_params:
-            thetas = np.ascontiguousarray(thetas)
-            Wc = None
-        else:
-            raise ValueError(f"thetas must have shape (S >= 1, {self.n_params}) or "
-                             f"({na}, S >= 1, {self.n_in + 1}, {self.n_out}), got {thetas.shape}")
-        n_samples = thetas.shape[0] if Wc is None else Wc.shape[1]
-        if n_samples < 1:
+        if thetas.ndim != 2 or thetas.shape[1] != self.n_params:
+            raise ValueError(f"thetas must have shape (S >= 1, {self.n_params}), "
+                             f"got {thetas.shape}")
+        if thetas.shape[0] < 1:
             raise ValueError("thetas must hold at least one parameter vector")
+        thetas = np.ascontiguousarray(thetas)
+        n_samples = thetas.shape[0]
         idx = np.asarray(sample_index)
         if idx.shape != (X.shape[0],) or not np.issubdtype(idx.dtype, np.integer):
             raise ValueError(f"sample_index must be integers of shape ({X.shape[0]},), "
@@ -584,34 +578,16 @@ class XCSF:
             group = np.asarray(group)
             if group.shape != (X.shape[0],) or not np.issubdtype(group.dtype, np.integer):
                 raise ValueError(f"the fixed groups must be integers of shape ({X.shape[0]},)")
-            group = group.astype(np.int64, copy=False)
-            if Wc is None:
-                Wc = self.params_by_classifier(thetas).reshape(na, n_samples, size)
-            # Rows of one group together: they read the same candidates and coefficients.
-            order = np.argsort(group, kind="stable")
-            _k.predict_params_fixed_kernel(X, order, group, index.values, index.ptr, index.cand,
-                                           index.coef, index.band, index.box, idx, Wc, self._cond,
-                                           self._fitness, na, self._thr, out, self._dims,
+            _k.predict_params_fixed_kernel(X, group.astype(np.int64, copy=False), index.values,
+                                           index.ptr, index.cand, index.coef, index.band,
+                                           index.box, idx, thetas, self._cond, self._fitness, na,
+                                           self._thr, out, self._dims,
                                            (0,) * index.values.shape[1])
             return out
-        if thetas is None:   # classifier-major: back to sample-major rows
-            thetas = np.ascontiguousarray(
-                Wc.reshape(na, n_samples, self.n_in + 1, self.n_out).transpose(1, 0, 3, 2)
-            ).reshape(n_samples, -1)
         for a, b, g, gemm in self._gemm_chunks(X):
             _k.predict_params_kernel(X[a:b], g, gemm, idx[a:b], thetas, self._cond,
                                      self._fitness, na, self._thr, out[a:b], self._dims)
         return out
-
-    def params_by_classifier(self, thetas) -> np.ndarray:
-        """Parameter vectors thetas (S, n_params) classifier-major: (na, S, n1, m), [i, s] = W_i^T
-        of thetas[s] (a copy)."""
-        thetas = np.asarray(thetas, dtype=np.float64)
-        if thetas.ndim != 2 or thetas.shape[1] != self.n_params:
-            raise ValueError(f"thetas must have shape (S, {self.n_params}), got {thetas.shape}")
-        S = thetas.shape[0]
-        return np.ascontiguousarray(
-            thetas.reshape(S, self.n_active, self.n_out, self.n_in + 1).transpose(1, 0, 3, 2))
 
     def fixed_index_is_current(self, index) -> bool:
         """True if index (a FixedInputIndex) was built for the current conditions."""
@@ -685,9 +661,13 @@ class XCSF:
         band = np.empty((gi.size, 2))
         band[:, 0] = _k.SLICE_RTOL * (2.0 * ww + 2.0 * fa * (tt + cc) + 1.0 + thr)
         band[:, 1] = _k.SLICE_RTOL * (2.0 * fy + 2.0 * fa)
-        box = np.empty((gi.size, 2 * ny))
-        box[:, 0::2] = y0[gi, ii] - half[gi, ii]
-        box[:, 1::2] = y0[gi, ii] + half[gi, ii]
+        # One dot product then gives d^2 - thr - band, so a sign test selects the candidates
+        # not certainly outside (the folding's rounding is far inside the band).
+        coef[:, nc - 1] -= thr + band[:, 0]
+        coef = np.hstack([coef, -band[:, 1:]])
+        box = np.empty((2 * ny, gi.size))
+        box[0::2] = (y0[gi, ii] - half[gi, ii]).T
+        box[1::2] = (y0[gi, ii] + half[gi, ii]).T
         ptr = np.zeros(G + 1, dtype=np.int64)
         np.cumsum(np.bincount(gi, minlength=G), out=ptr[1:])
         return FixedInputIndex(values, ptr, ii.astype(np.int64), coef, band, box, na,
