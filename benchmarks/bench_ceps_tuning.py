@@ -7,7 +7,8 @@ GCEPS iteration is one batched rollout of N + 1 parameter vectors x 94 targets =
 LCEPS iteration is the mean policy's recorded episode (the match) plus N + 1 episodes on one target.
 Baseline, measured in the same run: the same 9,494 episodes with a single shared theta (plain
 rollout, no per-episode parameters), i.e. what per-sample theta costs on top of a policy evaluation.
-The first goal (issue 5) was <= 10 s per GCEPS iteration on one core; it was set on a machine where
+On a machine with more than one CPU the GCEPS iterations are measured again on all of them (the
+rollouts on threads, as `tune` and `reproduce` run them by default). The first goal (issue 5) was <= 10 s per GCEPS iteration on one core; it was set on a machine where
 the baseline took 8.1 s, so the run also reports the machine-independent form, GCEPS <= 10 / 8.1 = 1.23 x
 the baseline of the same run. The budget goal: the paper's experiment 3 (100 GCEPS iterations) in
 <= 5 min, i.e. <= 3 s per iteration. With --repeat R the baseline and the GCEPS iterations are measured R
@@ -16,6 +17,7 @@ Run: python benchmarks/bench_ceps_tuning.py [--samples N] [--iterations K] [--re
 """
 
 import argparse
+import os
 import time
 
 import _common
@@ -27,6 +29,23 @@ from ceps_tuner.tuning import tune
 from xcsf_policy.policy import XCSFPolicy
 
 
+def _allowed_cpus() -> set:
+    """The CPUs this process may run on now (before pinning)."""
+    try:
+        return set(os.sched_getaffinity(0))
+    except AttributeError:
+        return set(range(os.cpu_count() or 1))
+
+
+def _unpin(cpus: set) -> bool:
+    """Let this process run on cpus again (after _common.pin_one_core); False if it cannot."""
+    try:
+        os.sched_setaffinity(0, cpus)
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=100, help="N")
@@ -34,6 +53,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=1, help="measurements of baseline and GCEPS (fastest kept)")
     ap.add_argument("--policy", default=str(_common.ROOT / "policies" / "pi_dagger.npz"))
     args = ap.parse_args()
+    cpus = _allowed_cpus()
     print(f"bench_ceps_tuning: {_common.pin_one_core()}, N = {args.samples}, policy {args.policy}")
     p = ArmParams()
     sets = make_target_sets(p)
@@ -65,6 +85,12 @@ def main():
             print(f"  measurement {r + 1}: baseline {bases[-1]:.3f} s, GCEPS {g:.3f} s "
                   f"({g / bases[-1]:.2f} x)", flush=True)
     base, g = min(bases), min(gs)
+    # The same GCEPS iterations on every CPU the process was given (rollouts on threads, see
+    # ceps_tuner.tuning.batched_rollouts): what `tune` and `reproduce` run by default.
+    g_all = None
+    if len(cpus) > 1 and _unpin(cpus):
+        g_all = min(per_iteration("gceps", T, threads=len(cpus))[0] for _ in range(max(1, args.repeat)))
+        _common.pin_one_core()
     lb, lb_eps = per_iteration("lceps", sets["B"][None])
     ls, ls_eps = per_iteration("lceps", sets["B"][None], weighting="share", reference_targets=L)
     lp, lp_eps = per_iteration("lceps", sets["B"][None], weighting="protected", reference_targets=L)
@@ -72,6 +98,8 @@ def main():
     lt, lt_eps = per_iteration("lceps", T, iterations=30)
     rows = [("baseline: 9,494 episodes, one shared theta", base, len(targets), 1.0),
             ("GCEPS iteration over T (N + 1 thetas x 94)", g, g_eps, g / base),
+            *([(f"GCEPS iteration over T, {len(cpus)} threads on {len(cpus)} CPUs", g_all, g_eps,
+                g_all / base)] if g_all is not None else []),
             ("LCEPS iteration on B, binary", lb, lb_eps, lb / base),
             ("LCEPS iteration on B, share (+ 50 L episodes)", ls, ls_eps, ls / base),
             ("LCEPS iteration on B, protected (+ 50 L episodes)", lp, lp_eps, lp / base),
@@ -84,9 +112,13 @@ def main():
     print(f"machine-independent form (the goal's machine: baseline 8.1 s, so <= 1.23 x baseline): "
           f"{'met' if g / base <= 10 / 8.1 else 'NOT met'} ({g / base:.2f} x baseline {base:.2f} s)")
     print(f"budget goal: experiment 3 (100 GCEPS iterations) in <= 5 min: "
-          f"{'met' if 100 * g <= 300 else 'NOT met'} ({100 * g / 60:.1f} min)")
+          f"{'met' if 100 * g <= 300 else 'NOT met'} on one core ({100 * g / 60:.1f} min)"
+          + ("" if g_all is None else f"; {'met' if 100 * g_all <= 300 else 'NOT met'} on {len(cpus)} "
+                                      f"CPUs ({100 * g_all / 60:.1f} min, {g / g_all:.2f}x one core)"))
     print("wall time of the paper's budgets at these rates (the paper ran 230 min of tuning):")
     print(_common.table([("GCEPS, 100 iterations over T", f"{100 * g / 60:.1f}"),
+                         *([(f"GCEPS, 100 iterations over T, {len(cpus)} CPUs", f"{100 * g_all / 60:.1f}")]
+                           if g_all is not None else []),
                          ("LCEPS, one sweep of T (94 iterations)", f"{94 * lt / 60:.1f}"),
                          ("LCEPS on B, 1,000 iterations (binary)", f"{1000 * lb / 60:.1f}"),
                          ("LCEPS, the GCEPS-100 episode budget (9,306 iterations)", f"{9306 * lt / 60:.1f}")],

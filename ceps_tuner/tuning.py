@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Optional
 
 import numpy as np
@@ -36,18 +38,73 @@ METHODS = ("lceps", "gceps", "lceps-active")
 WEIGHTINGS = ("binary", "share", "exclusive", "protected")
 
 
+#: Fewest episodes a rollout thread gets: below that a batch is not split (a thread's own
+#: per-step Python and start-up would cost more than the second core saves).
+MIN_EPISODES_PER_THREAD = 1000
+
+
+def default_threads() -> int:
+    """Rollout threads by default: ADAPTIVE_REACH_THREADS if set, else the CPUs this process may run
+    on (1 when pinned to one core, as the per-core benchmarks are)."""
+    env = os.environ.get("ADAPTIVE_REACH_THREADS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"ADAPTIVE_REACH_THREADS must be a positive integer, got {env!r}") from None
+        if n < 1:
+            raise ValueError(f"ADAPTIVE_REACH_THREADS must be a positive integer, got {env!r}")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:   # no sched_getaffinity (macOS)
+        return max(1, os.cpu_count() or 1)
+
+
+def rollout_chunks(s: int, m: int, max_batch: int = 20000, threads: int = 1) -> list[tuple[int, int]]:
+    """The parameter-vector ranges [a, b) of batched_rollouts: as few rollouts of at most ~max_batch
+    episodes as possible, but at least one per thread when each then keeps MIN_EPISODES_PER_THREAD
+    episodes; ranges of (nearly) equal sizes."""
+    if s < 1:
+        return []
+    per = max(1, max_batch // max(1, m))       # parameter vectors per rollout at most
+    n = -(-s // per)
+    if threads > 1:
+        n = max(n, min(threads, s, (s * m) // MIN_EPISODES_PER_THREAD))
+    bounds = [s * i // n for i in range(n + 1)]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
 def batched_rollouts(policy, params: ArmParams, thetas: np.ndarray, targets: np.ndarray,
-                     max_batch: int = 20000):
+                     max_batch: int = 20000, threads: Optional[int] = None):
     """Every (theta, target) episode, theta-major, in rollouts of at most ~max_batch episodes.
 
     Yields (a, b, RolloutResult) for thetas[a:b], each on every target: result row i * M + j is
-    thetas[a + i] on targets[j]."""
+    thetas[a + i] on targets[j]. threads (None: default_threads()): rollouts run side by side on
+    that many threads (the matching kernels release the GIL; numpy's array loops too). Every
+    episode is computed on its own, so the results are bit-identical whatever the threads and
+    the split (tested)."""
     s, m = thetas.shape[0], targets.shape[0]
-    per = max(1, max_batch // m)       # parameter vectors per rollout
-    for a in range(0, s, per):
-        b = min(s, a + per)
+    threads = default_threads() if threads is None else max(1, int(threads))
+    chunks = rollout_chunks(s, m, max_batch, threads)
+
+    def run(a, b):
         sample = np.repeat(np.arange(b - a), m)
-        yield a, b, rollout(params, policy.with_samples(thetas[a:b], sample), np.tile(targets, (b - a, 1)))
+        return rollout(params, policy.with_samples(thetas[a:b], sample), np.tile(targets, (b - a, 1)))
+
+    if threads == 1 or len(chunks) == 1:
+        for a, b in chunks:
+            yield a, b, run(a, b)
+        return
+    with ThreadPoolExecutor(max_workers=min(threads, len(chunks)),
+                            thread_name_prefix="rollout") as pool:
+        futures = [pool.submit(run, a, b) for a, b in chunks]
+        try:
+            for (a, b), fut in zip(chunks, futures):
+                yield a, b, fut.result()
+        finally:
+            for fut in futures:
+                fut.cancel()
 
 
 class PolicyEvaluator:
@@ -57,7 +114,8 @@ class PolicyEvaluator:
                  weighting: str = "binary", reference_targets: Optional[np.ndarray] = None,
                  goal_weight: float = 0.0, guard_targets: Optional[np.ndarray] = None,
                  guard_weight: float = 0.0, protected_ratio: float = PROTECTED_RATIO,
-                 reference_tolerance: Optional[float] = REFERENCE_TOLERANCE):
+                 reference_tolerance: Optional[float] = REFERENCE_TOLERANCE,
+                 threads: Optional[int] = None):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"unknown weighting {weighting!r} (one of {', '.join(WEIGHTINGS)})")
         if weighting in ("share", "exclusive", "protected") and reference_targets is None:
@@ -65,6 +123,7 @@ class PolicyEvaluator:
         self.policy = policy
         self.params = params or policy.params
         self.max_batch = int(max_batch)
+        self.threads = default_threads() if threads is None else max(1, int(threads))
         self.weighting = weighting
         self.reference_targets = None if reference_targets is None else np.asarray(reference_targets, float)
         self.goal_weight = float(goal_weight)
@@ -96,7 +155,8 @@ class PolicyEvaluator:
         guard = self.guard_targets
         run = targets if guard is None else np.vstack([targets, guard])
         out = np.empty((thetas.shape[0], m))
-        for a, b, res in batched_rollouts(self.policy, self.params, thetas, run, self.max_batch):
+        for a, b, res in batched_rollouts(self.policy, self.params, thetas, run, self.max_batch,
+                                          self.threads):
             n = b - a
             # Search cost: J, plus (optionally) goal_weight times the episode's closest approach to the
             # goal set (m; 0 when it reaches), which gives the sparse reward a gradient when no sample
@@ -185,7 +245,8 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
          guard_targets: Optional[np.ndarray] = None, guard_weight: float = 0.0,
          protected_ratio: float = PROTECTED_RATIO,
          reference_tolerance: Optional[float] = REFERENCE_TOLERANCE,
-         keep_best: Optional[bool] = None) -> tuple[np.ndarray, SearchResult]:
+         keep_best: Optional[bool] = None,
+         threads: Optional[int] = None) -> tuple[np.ndarray, SearchResult]:
     """Run one search on policy's parameters; returns (theta after, SearchResult). The policy is unchanged.
 
     method: 'lceps' (sweep over targets), 'lceps-active' (bandit target choice), 'gceps'.
@@ -214,6 +275,10 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     so its cost is exact, not a lucky draw: CEM's mean averages the elites, and where only a few
     samples reach the goal set (a threshold) the average of the elites may not. The extra episodes
     are added to SearchResult.total_episodes.
+
+    threads (None: default_threads()): threads of the batched rollouts (see batched_rollouts; GCEPS
+    over many targets uses them, the small batches of LCEPS do not); the result does not depend
+    on them.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
@@ -226,7 +291,7 @@ def tune(policy, method: str, targets: np.ndarray, rng: np.random.Generator,
     evaluator = PolicyEvaluator(policy, weighting=weighting, reference_targets=reference_targets,
                                 goal_weight=goal_weight, guard_targets=guard_targets,
                                 guard_weight=guard_weight, protected_ratio=protected_ratio,
-                                reference_tolerance=reference_tolerance)
+                                reference_tolerance=reference_tolerance, threads=threads)
     theta0 = policy.get_param_vector().copy()
     if method == "gceps":
         result = GCEPS(theta0, targets, cem=cem, search=search, var0=var0).run(
@@ -259,12 +324,13 @@ def evaluate_theta(policy, theta: np.ndarray, targets: np.ndarray) -> dict:
             "J": res.J.tolist(), "reached": res.reached.tolist(), "duration": res.duration.tolist()}
 
 
-def evaluate_thetas(policy, thetas: np.ndarray, targets: np.ndarray) -> dict:
-    """J (S, M) and reached (S, M) of each of S parameter vectors on each target (batched rollouts)."""
+def evaluate_thetas(policy, thetas: np.ndarray, targets: np.ndarray, threads: Optional[int] = None) -> dict:
+    """J (S, M) and reached (S, M) of each of S parameter vectors on each target (batched rollouts on
+    threads, see batched_rollouts)."""
     thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
     targets = np.asarray(targets, dtype=float).reshape(-1, 2)
     s, m = thetas.shape[0], targets.shape[0]
     J, reached = np.empty((s, m)), np.empty((s, m), dtype=bool)
-    for a, b, res in batched_rollouts(policy, policy.params, thetas, targets):
+    for a, b, res in batched_rollouts(policy, policy.params, thetas, targets, threads=threads):
         J[a:b], reached[a:b] = res.J.reshape(b - a, m), res.reached.reshape(b - a, m)
     return {"J": J, "reached": reached}

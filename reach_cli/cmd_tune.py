@@ -30,6 +30,15 @@ def add_arguments(p) -> None:
                         "than an average L episode's")
     p.add_argument("--goal-weight", type=float, default=0.0,
                    help="search cost J + this x closest approach to the goal set (m); 0 = the paper's J")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads for the batched rollouts (default: ADAPTIVE_REACH_THREADS or the CPUs "
+                        "this process may use); the result does not depend on it")
+
+
+def result_threads(threads) -> int:
+    """The rollout threads a run used (--threads or the default)."""
+    from ceps_tuner.tuning import default_threads
+    return default_threads() if threads is None else int(threads)
 
 
 def run(args) -> int:
@@ -41,6 +50,8 @@ def run(args) -> int:
 
     if args.iterations <= 0 and args.time_limit <= 0:
         args.iterations = 20
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     policy = XCSFPolicy.load(args.policy)
     p = policy.params
     name, targets = parse_targets(p, args.targets)
@@ -65,7 +76,7 @@ def run(args) -> int:
     theta, result = tune(policy, args.method, targets, np.random.default_rng(args.seed),
                          iterations=args.iterations, time_limit=args.time_limit, cem=cem, progress=progress,
                          weighting=args.weighting, reference_targets=L, goal_weight=args.goal_weight,
-                         protected_ratio=args.protected_ratio)
+                         protected_ratio=args.protected_ratio, threads=args.threads)
     elapsed = time.perf_counter() - t0
     after = {"targets": evaluate_theta(policy, theta, targets), "L": evaluate_theta(policy, theta, L)}
     tuned = policy.copy()
@@ -85,6 +96,6 @@ def run(args) -> int:
                             "episodes": r.total_episodes} for r in result.history],
             "before": before, "after": after, "elapsed_s": elapsed, "cem": cem.to_dict(),
             "weighting": args.weighting, "goal_weight": args.goal_weight,
-                                            "protected_ratio": args.protected_ratio})
+            "protected_ratio": args.protected_ratio, "threads": result_threads(args.threads)})
         print(f"wrote {args.json}")
     return 0

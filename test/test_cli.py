@@ -48,6 +48,25 @@ def test_tune_writes_a_policy_and_iteration_costs(tmp_path):
     assert XCSFPolicy.load(out).version == XCSFPolicy.load(policy).version + 1
 
 
+def test_tune_threads_do_not_change_the_result(tmp_path, capsys):
+    policy = ROOT / "policies" / "pi_dagger.npz"
+    runs = []
+    for threads in ("1", "2"):
+        out, js = tmp_path / f"g{threads}.npz", tmp_path / f"g{threads}.json"
+        assert main(["tune", "--method", "gceps", "--policy", str(policy), "--targets", "T", "--iterations", "1",
+                     "--samples", "24", "--sigma2-init", "0.001", "--threads", threads, "--out", str(out),
+                     "--json", str(js)]) == 0
+        d = json.loads(js.read_text())
+        assert d["threads"] == int(threads)
+        from xcsf_policy.policy import XCSFPolicy
+        runs.append((d["iterations"][0]["best_cost"], d["after"]["targets"]["J"],
+                     XCSFPolicy.load(out).get_param_vector()))
+    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
+    assert (runs[0][2] == runs[1][2]).all()
+    assert main(["tune", "--policy", str(policy), "--threads", "0", "--out", str(tmp_path / "x.npz")]) == 1
+    assert "--threads must be >= 1" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv", [["bag", "info", str(ROOT / "bags" / "demos_L" / "demo_00001_x-0015_y+0335")]])
 def test_bag_info_lists_the_episode(argv, capsys):
     assert main(argv) == 0

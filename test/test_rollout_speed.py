@@ -9,6 +9,7 @@ plain expressions it replaced.
 """
 
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +88,52 @@ def test_evaluator_costs_equal_separate_rollouts(shipped, thetas):
     np.testing.assert_array_equal(got["J"], J)
     parts = [(a, b) for a, b, _ in batched_rollouts(shipped, P, thetas, T, max_batch=25)]
     assert parts[0] == (0, 1) and parts[-1][1] == thetas.shape[0]
+
+
+def test_threaded_rollouts_are_bit_identical_and_run_on_threads(shipped, thetas, monkeypatch):
+    T = make_target_sets(P)["T"]
+    many = np.vstack([thetas] * 6)[:23]                  # 23 x 94 = 2,162 episodes: 2 threads of >= 1,000
+    one = PolicyEvaluator(shipped, threads=1).evaluate(many, T)
+    assert np.array_equal(PolicyEvaluator(shipped, threads=2).evaluate(many, T), one)
+    assert np.array_equal(PolicyEvaluator(shipped, threads=3, max_batch=800).evaluate(many, T), one)
+    assert np.array_equal(evaluate_thetas(shipped, many, T, threads=2)["J"], one)
+    import ceps_tuner.tuning as tuning
+    names, real = [], tuning.rollout
+
+    def spy(*args, **kwargs):
+        names.append(threading.current_thread().name)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tuning, "rollout", spy)
+    parts = [(a, b) for a, b, _ in batched_rollouts(shipped, P, many, T, threads=2)]
+    assert parts == [(0, 11), (11, 23)]                   # 1,034 and 1,128 episodes, in order
+    assert len(names) == 2 and all(n.startswith("rollout") for n in names)
+    names.clear()
+    list(batched_rollouts(shipped, P, many[:2], T, threads=2))   # 188 episodes: not split
+    assert names == [threading.current_thread().name]
+
+
+def test_rollout_chunks_and_default_threads(monkeypatch):
+    from ceps_tuner.tuning import MIN_EPISODES_PER_THREAD, default_threads, rollout_chunks
+    for s, m, mb, th in [(101, 94, 20000, 1), (101, 94, 20000, 2), (300, 94, 20000, 1),
+                         (5, 3, 20000, 4), (101, 94, 900, 2), (1, 94, 20000, 8)]:
+        ch = rollout_chunks(s, m, mb, th)
+        assert ch[0][0] == 0 and ch[-1][1] == s and all(a < b for a, b in ch)
+        assert all(ch[i][1] == ch[i + 1][0] for i in range(len(ch) - 1))
+        sizes = [b - a for a, b in ch]
+        assert max(sizes) - min(sizes) <= 1 and max(sizes) <= max(1, mb // m)
+        if len(ch) > -(-s // max(1, mb // m)):           # split only for the threads
+            assert len(ch) <= th and min(sizes) * m >= MIN_EPISODES_PER_THREAD
+    assert len(rollout_chunks(101, 94, 20000, 1)) == 1 and len(rollout_chunks(101, 94, 20000, 2)) == 2
+    assert len(rollout_chunks(5, 3, 20000, 4)) == 1
+    monkeypatch.setenv("ADAPTIVE_REACH_THREADS", "3")
+    assert default_threads() == 3
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv("ADAPTIVE_REACH_THREADS", bad)
+        with pytest.raises(ValueError, match="ADAPTIVE_REACH_THREADS"):
+            default_threads()
+    monkeypatch.delenv("ADAPTIVE_REACH_THREADS")
+    assert default_threads() >= 1
 
 
 def test_recorded_episode_and_match_counts_are_unchanged(shipped, thetas):

@@ -409,7 +409,7 @@ def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
         out[k] /= norm
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def predict_kernel(X, G, use_gemm, pop_cond, W, fitness, na, thr, out, dims):
     """Fitness-weighted prediction for each row of X (B, n) into out (B, m); W (N, m, n1)."""
     ws = _row_workspace(X.shape[1], pop_cond[2].shape[0], na)
@@ -420,7 +420,7 @@ def predict_kernel(X, G, use_gemm, pop_cond, W, fitness, na, thr, out, dims):
         _weighted_prediction(X[b], ws[0], cnt, pop_cond[0], Wf, 0, fitness, out[b], z, dims)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def predict_params_kernel(X, G, use_gemm, sample_index, thetas, pop_cond, fitness, na, thr,
                           out, dims):
     """Like predict_kernel, row b using weights thetas[sample_index[b]] (S, na m n1)."""
@@ -537,7 +537,7 @@ def slice_select(x, g, r2, nsel, bcand, bband, centre, affine, thr, idx, near, d
     return kept
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def predict_params_fixed_kernel(X, group, gvals, ptr, cand, coef, band, box, sample_index,
                                 thetas, pop_cond, fitness, na, thr, out, dims, fdims):
     """predict_params_kernel for rows whose first nf inputs are fixed per group.
