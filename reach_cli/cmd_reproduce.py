@@ -20,6 +20,7 @@ numbers; the wall times are measured and reported beside them.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -324,12 +325,20 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
     return exp2, t_tune
 
 
+def cost_text(best: float, mean: float) -> str:
+    """An iteration's progress text; an LCEPS iteration whose mean episode matched no classifier
+    (nothing to tune, no sample run) has no costs."""
+    if math.isnan(best) and math.isnan(mean):
+        return "no classifier matched: target skipped"
+    return f"best {best:+.5f}" + ("" if math.isnan(mean) else f" mean {mean:+.5f}")
+
+
 def _iteration_printer(label, total):
     from arm_sim.progress import Progress
     bar = Progress(total, label)
 
     def progress(it, best, mean, elapsed):
-        bar.update(it + 1, f"best {best:+.5f} mean {mean:+.5f}")
+        bar.update(it + 1, cost_text(best, mean))
         if it + 1 >= total:
             bar.close()
     return progress

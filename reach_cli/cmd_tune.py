@@ -45,6 +45,7 @@ def run(args) -> int:
     from arm_sim import make_target_sets, parse_targets
     from ceps_tuner.cem import CEMSettings
     from ceps_tuner.tuning import evaluate_theta, tune
+    from reach_cli.cmd_reproduce import cost_text
     from reach_cli.common import write_json
     from xcsf_policy.policy import XCSFPolicy
 
@@ -70,7 +71,7 @@ def run(args) -> int:
           f"{before['L']['J_mean']:+.5f} on L")
 
     def progress(it, best, mean, elapsed):
-        print(f"  iteration {it + 1}: best {best:+.5f}  mean {mean:+.5f}  ({elapsed:.1f} s)", flush=True)
+        print(f"  iteration {it + 1}: {cost_text(best, mean)}  ({elapsed:.1f} s)", flush=True)
 
     t0 = time.perf_counter()
     theta, result = tune(policy, args.method, targets, np.random.default_rng(args.seed),

@@ -99,3 +99,10 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     report = (out / "report.md").read_text()
     assert "Experiment 1" in report and "Table II" in report and "Fig. 7" in report and "round by round" in report
+
+
+def test_an_iteration_without_costs_reads_as_skipped():
+    from reach_cli.cmd_reproduce import cost_text
+    assert cost_text(float("nan"), float("nan")) == "no classifier matched: target skipped"
+    assert cost_text(-0.001, 0.002) == "best -0.00100 mean +0.00200"
+    assert cost_text(-0.001, float("nan")) == "best -0.00100"
