@@ -23,6 +23,7 @@ import math
 import os
 import re
 import shutil
+import struct
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -103,22 +104,50 @@ class _MetadataYAML:
     connection when it is added and metadata.yaml twice when the bag closes: ~12 ms of pure Python per
     episode bag (20-50 ms on a busy machine), on the recorder's thread, where it holds the GIL against
     the control loop and delays each EpisodeResult.  yaml_block writes the same documents in ~0.1 ms
-    (test/test_bags.py parses both with ruamel and compares them)."""
+    (test/test_bags.py parses both with ruamel and compares them).
+    The Writer's close dumps {"rosbag2_bagfile_information": info} for metadata.yaml, then info itself
+    (for the MCAP file's metadata record) with the same instance: the second is the first without its
+    top line and 2 spaces of indentation, reused rather than written again (~0.2 ms less per bag)."""
+
+    _TOP = "rosbag2_bagfile_information"
 
     def __init__(self, typ=None, pure=False):
         self.default_flow_style = False
+        self._inner = None            # (the inner document last dumped, its text at indent 0)
 
     def dump(self, data, stream) -> None:
+        inner = self._inner
+        if inner is not None and data is inner[0]:
+            stream.write(inner[1])
+            return
+        if isinstance(data, dict) and len(data) == 1 and isinstance(data.get(self._TOP), dict) \
+                and data[self._TOP]:
+            body = yaml_block(data[self._TOP], 2)
+            self._inner = (data[self._TOP], "".join(line[2:] for line in body.splitlines(True)))
+            stream.write(f"{self._TOP}:\n{body}")
+            return
         stream.write(yaml_block(data))
 
 
 def _rosbags_writer():
     """rosbags' Writer class, its metadata dumped by yaml_block (installed once, on first use)."""
-    from rosbags.rosbag2 import Writer, writer as writer_module
+    from rosbags.rosbag2 import Writer, storage_mcap, writer as writer_module
 
     if writer_module.YAML is not _MetadataYAML:
         writer_module.YAML = _MetadataYAML
+    if getattr(storage_mcap, "version", None) is not _package_version:
+        # The MCAP writer names its library (f"rosbags-{version('rosbags')}") in every new bag:
+        # importlib.metadata parses the package's METADATA each time, ~0.5 ms of a ~0.9 ms bag opening
+        storage_mcap.version = _package_version
     return Writer
+
+
+@lru_cache(maxsize=None)
+def _package_version(name: str) -> str:
+    """importlib.metadata.version, once per package and process."""
+    from importlib.metadata import version
+
+    return version(name)
 
 
 class BagError(ValueError):
@@ -200,6 +229,55 @@ def _definition(msgtype: str) -> tuple[str, str]:
     return store.generate_msgdef(msgtype, ros_version=2)[0], store.hash_rihs01(msgtype)
 
 
+_MCAP_MESSAGE = struct.Struct("<BQHIQQ")     # opcode 0x05, record length, channel, sequence, log, publish time
+
+
+def _fast_mcap(writer) -> bool:
+    """Whether _write_mcap_message may stand in for writer.write: rosbags' own MCAP storage (the
+    version pinned in requirements/python.txt) with no per-message compression."""
+    from rosbags.rosbag2.enums import CompressionMode
+    from rosbags.rosbag2.storage_mcap import McapWriter
+
+    st = getattr(writer, "storage", None)
+    return (type(st) is McapWriter and writer.compression_mode != CompressionMode.MESSAGE
+            and all(hasattr(st, a) for a in ("chunk", "channel_stats", "message_start_time",
+                                              "message_end_time", "close_chunk"))
+            and all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp")))
+
+
+_fast_mcap_real = _fast_mcap      # (for tests that switch the fast path off and on again)
+
+
+def _write_mcap_message(writer, conn, t_ns: int, data: bytes) -> None:
+    """rosbags' Writer.write + McapWriter.write for a connection of this writer, the same bookkeeping
+    and the same bytes (test/test_bags.py compares whole files), without their per-message checks and
+    six small writes: ~2/3 of the recorder's time per message went there (connection lookup by
+    dataclass equality, int.to_bytes, BytesIO).  Only for writers _fast_mcap accepts."""
+    st = writer.storage
+    cid = conn.id
+    if t_ns < st.message_start_time:
+        st.message_start_time = t_ns
+    if t_ns > st.message_end_time:
+        st.message_end_time = t_ns
+    st.channel_stats[cid] += 1
+    chunk = st.chunk
+    if t_ns < chunk.message_start_time:
+        chunk.message_start_time = t_ns
+    if t_ns > chunk.message_end_time:
+        chunk.message_end_time = t_ns
+    bio = chunk.bio
+    chunk.msgs[cid].append((t_ns, bio.tell()))
+    bio.write(_MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, 0, t_ns, t_ns))
+    bio.write(data)
+    if bio.tell() > 2**20:
+        st.close_chunk()
+    writer.counts[cid] += 1
+    if t_ns < writer.min_timestamp:
+        writer.min_timestamp = t_ns
+    if t_ns > writer.max_timestamp:
+        writer.max_timestamp = t_ns
+
+
 class EpisodeBagWriter:
     """Streams one episode into a new rosbag2 MCAP folder.
 
@@ -235,6 +313,7 @@ class EpisodeBagWriter:
         for topic, msgtype in TOPICS.items():
             msgdef, rihs01 = _definition(msgtype)
             self._conns[topic] = self._writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01)
+        self._fast = _fast_mcap(self._writer)
         self._flush_every = max(1, int(flush_every))
         self.fsync = bool(fsync)
         self._since_flush = 0
@@ -250,7 +329,10 @@ class EpisodeBagWriter:
     def _write_bytes(self, topic: str, t_ns: int, data: bytes) -> None:
         """One message's CDR (states and commands: arm_sim.cdr, the same bytes as rosbags' serialiser
         in a tenth of the time; the rest through rosbags)."""
-        self._writer.write(self._conns[topic], int(t_ns), data)
+        if self._fast:
+            _write_mcap_message(self._writer, self._conns[topic], int(t_ns), data)
+        else:
+            self._writer.write(self._conns[topic], int(t_ns), data)
         self._since_flush += 1
         if self._since_flush >= self._flush_every:
             self.flush()
@@ -280,10 +362,15 @@ class EpisodeBagWriter:
                     self._store.types["std_msgs/msg/String"](data=json.dumps(self._info, sort_keys=True)))
         self.flush()
 
-    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, in_goal: bool) -> None:
-        """One ArmState (and the matching JointState)."""
-        self._write_bytes("/arm/state", t_ns, cdr.encode_arm_state(
-            t_ns, q, qd, a, hand, hand_velocity, self.target, self.episode_id, step, in_goal))
+    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, in_goal: bool,
+              data: Optional[bytes] = None) -> None:
+        """One ArmState (and the matching JointState).  data: the ArmState's CDR if the caller encoded
+        it already (the simulator node records the bytes it publishes: cdr.encode_arm_state of these
+        values with this bag's target and episode id), written as given."""
+        if data is None:
+            data = cdr.encode_arm_state(t_ns, q, qd, a, hand, hand_velocity, self.target, self.episode_id,
+                                        step, in_goal)
+        self._write_bytes("/arm/state", t_ns, data)
         self._write_bytes("/joint_states", t_ns, cdr.encode_joint_state(t_ns, JOINT_NAMES, q, qd))
 
     def command(self, t_ns: int, step: int, u, controller: str, policy_version: int = 0,

@@ -69,6 +69,17 @@ def _state_offsets(frame_len: int) -> tuple[int, int]:
     return doubles, doubles + 8 * N_STATE_DOUBLES
 
 
+# Fixed layouts: a JointState or MuscleCommand whose strings and sequence lengths are given has every
+# field at a fixed offset, so their encoders copy a template made once (by the generic builders, the
+# reference) and write the stamp and numbers into it: ~1.5x faster than building the body field by
+# field (the recorder encodes both at every step).  (ArmState's numbers are most of its cost already.)
+_STAMP = struct.Struct("<iI")
+
+
+def _stamp(stamp_ns: int) -> tuple[int, int]:
+    return divmod(int(stamp_ns), 1_000_000_000)
+
+
 def encode_arm_state(stamp_ns: int, q, qd, activation, hand, hand_velocity, target, episode_id: int,
                      step: int, in_goal: bool, frame_id: str = "world") -> bytes:
     """adaptive_reach/msg/ArmState (hand, hand_velocity, target: x, y with z = 0)."""
@@ -108,6 +119,37 @@ def decode_arm_state(data: bytes) -> dict:
 
 def encode_joint_state(stamp_ns: int, names: tuple, position, velocity, frame_id: str = "") -> bytes:
     """sensor_msgs/msg/JointState with no effort."""
+    position = np.asarray(position, dtype=float).reshape(-1)
+    velocity = np.asarray(velocity, dtype=float).reshape(-1)
+    if not position.size or not velocity.size:
+        return _encode_joint_state_generic(stamp_ns, names, position, velocity, frame_id)
+    template, pos, vel = _joint_state_layout(tuple(names), frame_id, position.size, velocity.size)
+    buf = bytearray(template)
+    _STAMP.pack_into(buf, 4, *_stamp(stamp_ns))
+    buf[pos:pos + 8 * position.size] = position.astype("<f8", copy=False).tobytes()
+    buf[vel:vel + 8 * velocity.size] = velocity.astype("<f8", copy=False).tobytes()
+    return bytes(buf)
+
+
+@lru_cache(maxsize=16)
+def _joint_state_layout(names: tuple, frame_id: str, n_pos: int, n_vel: int) -> tuple[bytes, int, int]:
+    """(template, offset of the positions, of the velocities) in the whole message."""
+    body = bytearray()
+    _header(body, 0, frame_id.encode())
+    body += _pad(len(body), 4) * b"\x00"
+    body += _U32.pack(len(names))
+    for n in names:
+        _string(body, n.encode())
+    _doubles(body, np.zeros(n_pos), sequence=True)
+    pos = len(body) - 8 * n_pos
+    _doubles(body, np.zeros(n_vel), sequence=True)
+    vel = len(body) - 8 * n_vel
+    _doubles(body, np.zeros(0), sequence=True)
+    return ENCAPSULATION + bytes(body), 4 + pos, 4 + vel
+
+
+def _encode_joint_state_generic(stamp_ns: int, names: tuple, position, velocity, frame_id: str = "") -> bytes:
+    """encode_joint_state built field by field (the reference of the template)."""
     body = bytearray()
     _header(body, stamp_ns, frame_id.encode())
     body += _pad(len(body), 4) * b"\x00"
@@ -134,6 +176,31 @@ class Command(NamedTuple):
 def encode_muscle_command(stamp_ns: int, excitation, controller: str, policy_version: int = 0,
                           episode_id: int = 0, step: int = 0, frame_id: str = "") -> bytes:
     """adaptive_reach/msg/MuscleCommand."""
+    u = np.asarray(excitation, dtype=float).reshape(-1)
+    if not u.size:
+        return _encode_muscle_command_generic(stamp_ns, u, controller, policy_version, episode_id, step,
+                                              frame_id)
+    template, off, tail = _muscle_command_layout(frame_id, u.size, controller)
+    buf = bytearray(template)
+    _STAMP.pack_into(buf, 4, *_stamp(stamp_ns))
+    buf[off:off + 8 * u.size] = u.astype("<f8", copy=False).tobytes()
+    _CMD_TAIL.pack_into(buf, tail, int(policy_version), int(episode_id), int(step))
+    return bytes(buf)
+
+
+@lru_cache(maxsize=64)
+def _muscle_command_layout(frame_id: str, n: int, controller: str) -> tuple[bytes, int, int]:
+    """(template, offset of the excitations, of the tail) in the whole message."""
+    template = _encode_muscle_command_generic(0, np.zeros(n), controller, 0, 0, 0, frame_id)
+    body = bytearray()
+    _header(body, 0, frame_id.encode())
+    _doubles(body, np.zeros(n), sequence=True)
+    return template, 4 + len(body) - 8 * n, len(template) - _CMD_TAIL.size
+
+
+def _encode_muscle_command_generic(stamp_ns: int, excitation, controller: str, policy_version: int = 0,
+                                   episode_id: int = 0, step: int = 0, frame_id: str = "") -> bytes:
+    """encode_muscle_command built field by field (the reference of the template)."""
     body = bytearray()
     _header(body, stamp_ns, frame_id.encode())
     _doubles(body, np.asarray(excitation, dtype=float).reshape(-1), sequence=True)

@@ -20,6 +20,8 @@ from typing import Optional
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from rclpy.time import Time
 from rcl_interfaces.msg import ParameterDescriptor
 from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
@@ -62,7 +64,8 @@ class ArmSimNode(Node):
         self.sim = Simulator(self.params, bag_dir=Path(bag_dir) if bag_dir else None,
                              clock=lambda: self.get_clock().now().nanoseconds,
                              background=bool(self.get_parameter("record_background").value),
-                             on_error=lambda message: self.get_logger().error(message))
+                             on_error=lambda message: self.get_logger().error(message),
+                             encode_states=True)
         self.markers = bool(self.get_parameter("markers").value)
         self.marker_every = max(1, int(self.get_parameter("marker_every").value))
 
@@ -169,10 +172,14 @@ class ArmSimNode(Node):
 
     def _publish(self, report, typed: bool = False) -> Optional[ArmState]:
         """Publish the state now (and, to whoever listens, JointState and markers); typed: also return
-        it as an ArmState message."""
-        now = self.get_clock().now()
-        stamp_ns = now.nanoseconds
-        self.state_pub.publish(convert.arm_state_cdr(stamp_ns, self.sim, report))
+        it as an ArmState message.  A state of a running episode is the one its bag recorded, stamp and
+        bytes (report.state_cdr); the rest (idle, an episode's last state: episode 0) is encoded here."""
+        if report is not None and report.state_cdr is not None and self.sim.running:
+            stamp_ns, data = report.stamp_ns, report.state_cdr
+        else:
+            stamp_ns = self.get_clock().now().nanoseconds
+            data = convert.arm_state_cdr(stamp_ns, self.sim, report)
+        self.state_pub.publish(data)
         # JointState and markers are for viewers (RViz, Foxglove, a recorder); the episode bags record
         # JointState themselves.  Sent only when someone listens.
         if self.joint_pub.get_subscription_count():
@@ -180,8 +187,8 @@ class ArmSimNode(Node):
         if self.marker_pub is not None and (report is None or self.sim.step % self.marker_every == 0
                                             or report.finished is not None) \
                 and self.marker_pub.get_subscription_count():
-            self.marker_pub.publish(self._markers(now.to_msg()))
-        return convert.arm_state_msg(stamp_ns, self.sim, report) if typed else None
+            self.marker_pub.publish(self._markers(Time(nanoseconds=stamp_ns).to_msg()))
+        return deserialize_message(data, ArmState) if typed else None
 
     def _refuse(self, reason: str):
         self.sim.refuse(reason)

@@ -32,6 +32,17 @@ from .simulator import validate_target
 #: traffic of a 1 kHz lockstep loop for a client that draws a progress bar
 FEEDBACK_PERIOD = 0.02
 
+#: How long (s) the Reach action server keeps a finished goal (its status and result) for clients that
+#: ask for the result late.  rclpy's default, 900 s, kept every goal of the last 15 minutes in the
+#: status array the server publishes at each change of any goal (accepted, executing, succeeded): at
+#: 25 episodes/s that array grew by 25 entries a second and every client parses all of it (~20 us an
+#: entry in rclpy), so the time between two back-to-back goals grew by ~0.5 ms per second of running
+#: (benchmarks/bench_ros_loop.py; a tuning session sends goals for hours).  Clients ask for the result
+#: right after the goal is accepted (reach_cli, the tuner, the benchmark's probe), long before it ends.
+#: Measured between back-to-back lockstep episodes (EpisodeResult -> Reach result at the client,
+#: median): 900 s 3.5-5.5 ms, 2 s 2.0-2.4 ms, 0.5 s 1.2-1.4 ms; 1 s keeps a margin for a slow client.
+RESULT_TIMEOUT = 1.0
+
 
 @dataclass
 class _Active:
@@ -55,12 +66,15 @@ class ReachServer:
     when an episode begins (e.g. reset a planner); command(state_dict) -> u (6,) for each state, with
     state_dict from arm_sim.convert.state_arrays.  version() -> the policy version stamped on commands.
     on_result(EpisodeResult) is called for each finished episode of this controller.
+    result_timeout: s the action server keeps a finished goal for late result requests
+    (RESULT_TIMEOUT).
     """
 
     def __init__(self, node, params, controller: str, start: Callable[[np.ndarray], None],
                  command: Callable[[dict], np.ndarray], version: Callable[[], int] = lambda: 0,
                  on_result: Optional[Callable[[EpisodeResult], None]] = None, goal_topic: bool = True,
-                 action: bool = True, finalize: Optional[Callable[[EpisodeResult], None]] = None):
+                 action: bool = True, finalize: Optional[Callable[[EpisodeResult], None]] = None,
+                 result_timeout: float = RESULT_TIMEOUT):
         self.node = node
         self.params = params
         self.controller = controller
@@ -90,7 +104,8 @@ class ReachServer:
                                    execute_callback=self.execute_callback,
                                    goal_callback=self.goal_request_callback,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
-                                   handle_accepted_callback=self.accepted_callback)
+                                   handle_accepted_callback=self.accepted_callback,
+                                   result_timeout=result_timeout)
 
     # ---- goals ----
     def check_target(self, xy) -> tuple[Optional[np.ndarray], str]:

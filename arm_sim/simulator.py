@@ -23,7 +23,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import bags
+from . import bags, cdr
 from .params import ArmParams
 from .plant import PlantState, control_step, hand_position, hand_velocity, inverse_kinematics, reachable
 
@@ -43,6 +43,9 @@ class StepReport:
     closed: when this call ended an episode (apply's `finished`, the episode a reset pre-empted), a
     Future resolved with that episode's summary once its bag is closed and complete (at once when not
     recording); None otherwise.
+    stamp_ns, state_cdr: when the state was recorded, its stamp and, if the simulator encodes states
+    (Simulator.encode_states), the ArmState CDR that went to the bag: the episode's id and target, so
+    the very bytes to publish while the episode runs (arm_sim.convert.arm_state_cdr gives the same).
     """
 
     state: PlantState
@@ -50,6 +53,8 @@ class StepReport:
     in_goal: bool
     finished: Optional[bags.EpisodeSummary] = None
     closed: Optional[Future] = None
+    stamp_ns: Optional[int] = None
+    state_cdr: Optional[bytes] = None
 
 
 def _done(summary) -> Future:
@@ -99,8 +104,9 @@ class BagRecorder:
     Why a thread: writing a chunk costs ~0.1-0.2 ms (zstd), an fsync 0.5-10 ms, opening a bag ~2 ms and
     closing it ~1 ms (index, footer, metadata.yaml: bags.yaml_block; ruamel took 12-50 ms): on the
     control loop that is jitter a 100 Hz loop cannot afford.  The hot path only puts small records
-    (stamps and copies of the arrays) on a SimpleQueue; the thread encodes them (arm_sim.cdr, ~10 us a
-    step), writes, flushes and closes.
+    (stamps and copies of the arrays; the ArmState's CDR too when the caller encoded it to publish it:
+    Simulator.encode_states) on a SimpleQueue; the thread encodes the rest (arm_sim.cdr, a few us a
+    step), writes (bags._write_mcap_message), flushes and closes.
     Flushing: every flush_every messages (~7 steps) and, once the queue runs dry, flush_period s after
     the first unflushed message at the latest, so a killed process loses little (60-message chunks
     would make bags ~20 % smaller but lose 3x more at a kill).
@@ -145,9 +151,11 @@ class BagRecorder:
     def open(self, path: Path, info: dict, t_ns: int) -> None:
         self._put(("open", path, info, t_ns))
 
-    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, goal: bool) -> None:
-        """One state; the arrays must not change afterwards (pass copies)."""
-        self._put(("state", t_ns, step, q, qd, a, hand, hand_velocity, goal))
+    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, goal: bool,
+              data: Optional[bytes] = None) -> None:
+        """One state; the arrays must not change afterwards (pass copies).  data: its ArmState CDR if
+        already encoded (bags.EpisodeBagWriter.state)."""
+        self._put(("state", t_ns, step, q, qd, a, hand, hand_velocity, goal, data))
 
     def command(self, t_ns: int, step: int, u, controller: str, policy_version: int) -> None:
         self._put(("command", t_ns, step, u, controller, policy_version))
@@ -209,6 +217,8 @@ class BagRecorder:
                 w = bags.EpisodeBagWriter(Path(d) / "bag", self.params, {"target": [0.0, 0.0]}, fsync=False)
                 w.info(0)
                 w.state(0, 0, z2, z2, z6, z2, z2, False)
+                w.state(0, 1, z2, z2, z6, z2, z2, False, data=cdr.encode_arm_state(
+                    0, z2, z2, z6, z2, z2, z2, 0, 1, False))
                 w.command(0, 0, z6, "")
                 w.result(0, bags.EpisodeSummary(z2, 0.0, 0.0, 0.0, False, 0, 0.0))
                 w.close()
@@ -254,8 +264,8 @@ class BagRecorder:
                                              fsync=self.fsync)
         self._writer.info(t_ns)
 
-    def _state(self, t_ns, step, q, qd, a, hand, hv, goal) -> None:
-        self._writer.state(t_ns, step, q, qd, a, hand, hv, goal)
+    def _state(self, t_ns, step, q, qd, a, hand, hv, goal, data) -> None:
+        self._writer.state(t_ns, step, q, qd, a, hand, hv, goal, data=data)
 
     def _command(self, t_ns, step, u, controller, policy_version) -> None:
         self._writer.command(t_ns, step, u, controller, policy_version)
@@ -282,13 +292,17 @@ class Simulator:
     end); False writes inline, as offline tools and tests may prefer.  fsync: fsync every flushed
     chunk instead of once per bag at its close.  on_error(message): called (from the recorder's
     thread) when recording fails; the loop goes on, see recorder.error.
+    encode_states: encode each recorded state's ArmState CDR here (StepReport.state_cdr) and hand the
+    bytes to the recorder: for a caller that publishes them (the node), so a state is encoded once,
+    not once to publish and again on the recorder's thread.
     """
 
     def __init__(self, params: ArmParams, bag_dir: Optional[str | Path] = None,
                  clock: Optional[Callable[[], int]] = None, bag_prefix: str = "sim",
                  background: bool = True, fsync: bool = False,
-                 on_error: Optional[Callable[[str], None]] = None):
+                 on_error: Optional[Callable[[str], None]] = None, encode_states: bool = False):
         self.params = params
+        self.encode_states = bool(encode_states)
         self.bag_dir = Path(bag_dir) if bag_dir else None
         self.bag_prefix = bag_prefix
         self.clock = clock or time.time_ns
@@ -382,8 +396,8 @@ class Simulator:
             self.running = False
             self.episode_id = 0
         goal = self.in_goal()
-        self._record_state(goal)
-        return StepReport(self.state, self.step, goal, closed=closed), pre
+        stamp, data = self._record_state(goal)
+        return StepReport(self.state, self.step, goal, closed=closed, stamp_ns=stamp, state_cdr=data), pre
 
     def apply(self, u, controller: str = "", policy_version: int = 0) -> StepReport:
         """Advance one control period under command u (6,), which must already be validated."""
@@ -399,6 +413,7 @@ class Simulator:
         self._set_state(control_step(p, self.state, u))
         finished = closed = None
         goal = False
+        stamp = data = None
         if self.running:
             e = float(u[0] @ u[0]) * p.dt_control
             goal = self.in_goal()
@@ -406,12 +421,12 @@ class Simulator:
             self.effort += e
             self.discount *= p.gamma
             self.step += 1
-            self._record_state(goal)
+            stamp, data = self._record_state(goal)
             if goal:
                 finished, closed = self._end("reached")
             elif self.step >= p.max_steps:
                 finished, closed = self._end("timeout")
-        return StepReport(self.state, self.step, goal, finished, closed)
+        return StepReport(self.state, self.step, goal, finished, closed, stamp, data)
 
     def end_episode(self, outcome: str) -> Optional[bags.EpisodeSummary]:
         """Finish the running episode (its result recorded and its bag closed, in the background if
@@ -460,8 +475,17 @@ class Simulator:
         self._recording = True
         self.bag_path = str(path)
 
-    def _record_state(self, goal: bool) -> None:
-        if self._recording:
-            s = self.state
-            self.recorder.state(self.clock(), self.step, s.q[0].copy(), s.qd[0].copy(), s.a[0].copy(),
-                                self._hand, self._hand_velocity, goal)
+    def _record_state(self, goal: bool) -> tuple[Optional[int], Optional[bytes]]:
+        """Record the state (of a running episode); (its stamp, its ArmState CDR if encode_states), or
+        (None, None) when not recording."""
+        if not self._recording:
+            return None, None
+        s = self.state
+        t_ns = self.clock()
+        data = None
+        if self.encode_states:
+            data = cdr.encode_arm_state(t_ns, s.q[0], s.qd[0], s.a[0], self._hand, self._hand_velocity,
+                                        self.target, self.episode_id, self.step, goal)
+        self.recorder.state(t_ns, self.step, s.q[0].copy(), s.qd[0].copy(), s.a[0].copy(),
+                            self._hand, self._hand_velocity, goal, data)
+        return t_ns, data

@@ -192,3 +192,69 @@ def test_metadata_yaml_reads_back_as_written():
                    [1, [2, 3]], {}],
         "custom_data": {"adaptive_reach.info": json.dumps({"a": [1, 2], "b": "c: d"})}}}
     assert YAML(typ="safe").load(bags.yaml_block(data)) == data
+
+
+def test_metadata_dumped_twice_at_close_is_written_once_and_both_copies_agree(tmp_path, episodes):
+    """rosbags' Writer dumps metadata.yaml's document and then its inner part (the MCAP file's
+    "rosbag2" metadata record) with one YAML instance: bags._MetadataYAML reuses the first text for
+    the second; both must be what yaml_block writes for each document."""
+    from io import StringIO
+
+    inner = {"version": 9, "relative_file_paths": ["a.mcap"], "custom_data": {"k": "v: w"},
+             "topics_with_message_count": [{"topic_metadata": {"name": "/t"}, "message_count": 3}]}
+    y = bags._MetadataYAML(typ="safe")
+    first, second = StringIO(), StringIO()
+    y.dump({"rosbag2_bagfile_information": inner}, first)
+    y.dump(inner, second)
+    assert first.getvalue() == bags.yaml_block({"rosbag2_bagfile_information": inner})
+    assert second.getvalue() == bags.yaml_block(inner)
+    other = dict(inner, version=8)          # another document of the same instance: written anew
+    third = StringIO()
+    y.dump(other, third)
+    assert third.getvalue() == bags.yaml_block(other)
+
+    path = bags.write_episode(tmp_path / "ep", P, episodes[0])
+    from ruamel.yaml import YAML
+    meta = YAML(typ="safe").load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    with open(next(path.glob("*.mcap")), "rb") as fh:
+        record = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}["rosbag2"]
+    assert YAML(typ="safe").load(record["serialized_metadata"]) == meta
+    assert record["serialized_metadata"] == bags.yaml_block(meta).strip()
+
+
+def test_bags_name_the_rosbags_version_without_parsing_package_metadata_each_time(tmp_path, episodes):
+    from importlib.metadata import version
+    bags.write_episode(tmp_path / "a", P, episodes[0])
+    bags._package_version.cache_clear()
+    bags.write_episode(tmp_path / "b", P, episodes[0])
+    bags.write_episode(tmp_path / "c", P, episodes[0])
+    assert bags._package_version.cache_info().misses == 1
+    with open(next((tmp_path / "c").glob("*.mcap")), "rb") as fh:
+        assert make_reader(fh).get_header().library == f"rosbags-{version('rosbags')}"
+
+
+def test_fast_message_writes_give_the_files_rosbags_writes(tmp_path, episodes, monkeypatch):
+    """EpisodeBagWriter writes messages to rosbags' MCAP storage directly (bags._write_mcap_message):
+    the files must be byte for byte those of rosbags' Writer.write, chunking and index included."""
+    e = episodes[1]                                      # with labels: every topic
+    real_write = bags._write_mcap_message
+    fast = bags.write_episode(tmp_path / "fast" / "ep", P, e)
+    calls = []
+    monkeypatch.setattr(bags, "_write_mcap_message", lambda *a: calls.append(a))   # must not be used
+    monkeypatch.setattr(bags, "_fast_mcap", lambda writer: False)
+    slow = bags.write_episode(tmp_path / "slow" / "ep", P, e)
+    assert not calls
+    assert (fast / "ep.mcap").read_bytes() == (slow / "ep.mcap").read_bytes()
+    assert (fast / "metadata.yaml").read_text() == (slow / "metadata.yaml").read_text()
+    # Small chunks too (the recorder's flush_every), and a flush left pending at close.
+    monkeypatch.setattr(bags, "_write_mcap_message", real_write)
+    for name, fast_ok in (("fast2", True), ("slow2", False)):
+        monkeypatch.setattr(bags, "_fast_mcap", bags._fast_mcap_real if fast_ok else (lambda w: False))
+        with bags.EpisodeBagWriter(tmp_path / name / "ep", P, {"episode_id": 3, "target": [0.1, 0.4]},
+                                   flush_every=5, fsync=False) as w:
+            w.info(1)
+            for k in range(23):
+                w.state(10 + k, k, e.q[k], e.qd[k], e.a[k], e.hand[k], e.hand_velocity[k], False)
+                w.command(10 + k, k, e.u[k], "test", 2)
+    assert (tmp_path / "fast2/ep/ep.mcap").read_bytes() == (tmp_path / "slow2/ep/ep.mcap").read_bytes()
+    assert bags.read_episodes(tmp_path / "fast2")[0].q.shape == (23, 2)

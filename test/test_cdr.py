@@ -103,3 +103,32 @@ def test_rclpy_reads_ours_and_we_read_rclpys():
     back = rclpy_serialization.deserialize_message(cdr.encode_muscle_command(STAMP, A, "nops", 1, 2, 3),
                                                    msgs.MuscleCommand)
     assert list(back.excitation) == list(A) and back.controller == "nops" and back.step == 3
+
+
+@pytest.mark.parametrize("frame", ["", "world", "abc", "abcdefgh"])
+def test_template_encoders_match_rosbags_for_every_layout_and_repeated_use(frame):
+    """JointState and MuscleCommand are copied from a template per layout (strings, lengths): every
+    layout and every reuse of one must give rosbags' bytes (stamps, numbers and counters change)."""
+    for names, n in ((JOINT_NAMES, 2), (("a",), 1), (("shoulder", "elbow", "x"), 3)):
+        for k in range(3):
+            pos, vel = rng.normal(size=n), rng.normal(size=n)
+            stamp = STAMP + k * 1_000_000_007
+            st = typestore()
+            t = st.types
+            header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](
+                sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000), frame_id=frame)
+            ref = bytes(st.serialize_cdr(t["sensor_msgs/msg/JointState"](
+                header=header, name=list(names), position=pos, velocity=vel, effort=np.zeros(0)),
+                "sensor_msgs/msg/JointState"))
+            assert cdr.encode_joint_state(stamp, names, pos, vel, frame) == ref
+            assert cdr._encode_joint_state_generic(stamp, names, pos, vel, frame) == ref
+    for controller in ("policy", "nops", "", "x" * 13):
+        for n in (1, 6, 7):
+            for k in range(3):
+                u = rng.random(n)
+                stamp = STAMP + k * 999_999_999
+                ref = cdr._encode_muscle_command_generic(stamp, u, controller, k, 100 + k, 7 * k, frame)
+                assert cdr.encode_muscle_command(stamp, u, controller, k, 100 + k, 7 * k, frame) == ref
+                c = cdr.decode_muscle_command(ref)
+                assert np.array_equal(c.excitation, u) and (c.policy_version, c.episode_id, c.step) == \
+                    (k, 100 + k, 7 * k) and c.controller == controller and c.stamp_ns == stamp

@@ -65,8 +65,18 @@ def test_bringup_goal_and_sigkill_of_the_simulator(tmp_path):
         live = tmp_path / "bags" / "live"
         end = time.monotonic() + 60
         while time.monotonic() < end and len([p for p in live.glob("sim_*") if p.is_dir()]) < 2:
-            time.sleep(0.01)
-        time.sleep(0.2)
+            time.sleep(0.005)
+        # Kill as soon as the episode's bag has grown past what its opening wrote (a chunk of states is
+        # on disk): in lockstep the 200 steps take only ~0.2 s, so a fixed delay could outlast them.
+        episode = sorted(p for p in live.glob("sim_*") if p.is_dir())[-1]
+        sizes = []
+        while time.monotonic() < end:
+            size = sum(f.stat().st_size for f in episode.glob("*.mcap"))
+            if sizes and size > sizes[0] > 0:
+                break
+            if size > 0 and not sizes:
+                sizes.append(size)
+            time.sleep(0.002)
         sim.kill()
         runner.kill()
         runner.wait()

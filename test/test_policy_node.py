@@ -161,3 +161,17 @@ def test_malformed_state_bytes_are_ignored_and_the_episode_goes_on(system):
     assert client.wait(lambda: len(client.results) > n, 20.0)
     assert client.results[-1].reached and client.results[-1].cost == pytest.approx(J, abs=1e-9)
     assert len(commands) == client.results[-1].steps
+
+
+def test_finished_goals_are_dropped_after_the_result_timeout(system):
+    """The Reach server keeps a finished goal (in the status array every client parses at every goal
+    change) for RESULT_TIMEOUT s, not rclpy's 15 minutes: back-to-back goals stay as cheap as the first."""
+    from arm_sim.reach_server import RESULT_TIMEOUT
+    sim, pol, client = system
+    target, _, _ = reached_target()
+    ok, res = client.reach(target, controller="policy")
+    assert ok and res.success
+    assert len(pol.reach.action._goal_handles) == 1         # still there for a late result request
+    t0 = time.monotonic()
+    assert client.wait(lambda: not pol.reach.action._goal_handles, RESULT_TIMEOUT + 5.0)
+    assert time.monotonic() - t0 >= 0.5 * RESULT_TIMEOUT

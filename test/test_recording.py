@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from arm_sim import ArmParams, bags
+from arm_sim.plant import hand_position, hand_velocity
 from arm_sim.simulator import Simulator
 
 P = ArmParams()
@@ -210,3 +211,40 @@ def test_simulator_in_goal_is_the_task_s():
         assert sim.in_goal() == ref, (q, qd)
         agree += ref
     assert 100 < agree < 2900          # both sides of the edge were tried
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_states_encoded_once_are_the_bytes_the_bag_records(tmp_path, background):
+    """encode_states: each recorded state's ArmState CDR is made once (StepReport.state_cdr, what the
+    node publishes) and written to the bag as is; the bags are byte for byte those of a simulator that
+    leaves the encoding to its recorder."""
+    from arm_sim import cdr
+
+    reports = {}
+    for encode in (False, True):
+        sim = Simulator(P, bag_dir=tmp_path / str(encode), clock=counting_clock(), background=background,
+                        encode_states=encode)
+        rng = np.random.default_rng(5)
+        got = []
+        report, _ = sim.reset(TARGETS[0], controller="test")
+        got.append(report)
+        for _ in range(12):
+            got.append(sim.apply(rng.uniform(0, 0.2, size=6), "test"))
+        sim.close()
+        reports[encode] = got
+    for r in reports[False]:
+        assert r.state_cdr is None and r.stamp_ns is not None
+    for k, r in enumerate(reports[True]):
+        assert r.step == k
+        hand = hand_position(P, r.state.q)[0]
+        hv = hand_velocity(P, r.state.q, r.state.qd)[0]
+        assert r.state_cdr == cdr.encode_arm_state(r.stamp_ns, r.state.q[0], r.state.qd[0], r.state.a[0],
+                                                   hand, hv, TARGETS[0], 1, k, r.in_goal)
+    raws = []
+    for encode in (False, True):
+        bag = next((tmp_path / str(encode)).iterdir())
+        raws.append([m for m in bags.read_bag_file(next(bag.glob("*.mcap")), keep_raw=True).raw
+                     if m[0] != "/arm/episode_result"])           # (its bag_path differs)
+    assert len(raws[0]) == 1 + 13 + 13 + 12 and raws[0] == raws[1]
+    states = [(t, data) for topic, _, t, data in raws[1] if topic == "/arm/state"]
+    assert states == [(r.stamp_ns, r.state_cdr) for r in reports[True]]

@@ -160,3 +160,31 @@ def test_realtime_mode_steps_at_the_control_rate(ros_context, tmp_path):
         sim.shutdown()
         sim.destroy_node()
         client.close()
+
+
+def test_published_states_are_the_bytes_and_stamps_the_bag_records(lockstep):
+    """A running episode's ArmState is encoded once: what goes out on /arm/state is what its bag holds
+    (stamp and bytes); only the last state, published after the episode ended, says episode 0."""
+    from adaptive_reach.msg import ArmState
+    from arm_sim import cdr, convert
+    sim, client = lockstep
+    raw = []
+    client.node.create_subscription(ArmState, "arm/state", lambda data: raw.append(bytes(data)),
+                                    convert.STATE_QOS, raw=True)
+    time.sleep(0.5)          # the new reader matched
+    res = client.reset((-0.1, 0.45))
+    eid = res.episode_id
+    for k in range(5):
+        client.command(np.full(6, 0.1), eid, k)
+        assert wait_for(lambda: any(cdr.decode_arm_state(d)["step"] == k + 1 for d in raw), 5.0)
+    client.reset()           # ends it (cancelled): the bag closes
+    assert wait_for(lambda: client.results and client.results[-1].episode_id == eid, 5.0)
+    path = client.results[-1].bag_path
+    bag = bags.read_bag_file(next(__import__("pathlib").Path(path).glob("*.mcap")), keep_raw=True)
+    recorded = [(t, d) for topic, _, t, d in bag.raw if topic == "/arm/state"]
+    published = {cdr.decode_arm_state(d)["step"]: d for d in raw if cdr.decode_arm_state(d)["episode_id"] == eid}
+    assert len(recorded) == 6 and sorted(published) == list(range(6))
+    for t, d in recorded:
+        s = cdr.decode_arm_state(d)
+        assert published[s["step"]] == d and s["stamp_ns"] == t
+    assert res.state.header.stamp.sec * 1_000_000_000 + res.state.header.stamp.nanosec == recorded[0][0]
