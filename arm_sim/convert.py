@@ -11,6 +11,7 @@ This module and node.py are the only arm_sim modules that import rclpy or messag
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import os
 from typing import Any, Optional
@@ -182,6 +183,19 @@ EXECUTOR_ENV = "ADAPTIVE_REACH_EXECUTOR"
 EXECUTORS = ("events", "single", "multi")
 
 
+def freeze_startup_objects() -> int:
+    """Collect once, then move every object alive now (modules, rclpy, numpy, rosbags' typestore: ~40k
+    or more) out of the garbage collector's reach (gc.freeze); returns how many were frozen.
+
+    A full collection walks every tracked object: ~10-20 ms in a node process, a missed deadline
+    whenever the collector runs one in the middle of a 100 Hz control loop. Frozen startup objects
+    are never traversed again, so the collections that remain walk what the loop itself keeps.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def run_node(node_factory, args: Optional[list] = None, executor: Optional[str] = None) -> None:
     """init; spin (EventsExecutor via spin_once: its spin() is broken in the 7.1 wheel); clean shutdown.
 
@@ -199,6 +213,7 @@ def run_node(node_factory, args: Optional[list] = None, executor: Optional[str] 
         node = node_factory()
         ex = make_executor(kind or getattr(node, "executor_kind", "events"))
         ex.add_node(node)
+        freeze_startup_objects()
         while rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):

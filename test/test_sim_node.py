@@ -188,3 +188,17 @@ def test_published_states_are_the_bytes_and_stamps_the_bag_records(lockstep):
         s = cdr.decode_arm_state(d)
         assert published[s["step"]] == d and s["stamp_ns"] == t
     assert res.state.header.stamp.sec * 1_000_000_000 + res.state.header.stamp.nanosec == recorded[0][0]
+
+
+def test_startup_objects_are_frozen_out_of_the_collectors_reach():
+    """run_node freezes what start-up created, so a full collection in the control loop walks only
+    the loop's own objects (the 10-20 ms walk over ~40k start-up objects was a missed deadline)."""
+    import gc
+    from arm_sim import convert
+    keep = [[i] for i in range(1000)]          # tracked objects alive "at start-up"
+    try:
+        frozen = convert.freeze_startup_objects()
+        assert frozen == gc.get_freeze_count() and frozen >= len(keep)
+        assert all(not any(o is k for o in gc.get_objects(generation=2)) for k in keep[:5])
+    finally:
+        gc.unfreeze()
