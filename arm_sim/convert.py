@@ -201,7 +201,8 @@ def run_node(node_factory, args: Optional[list] = None, executor: Optional[str] 
 
     The executor: `executor` if given, else the environment variable ADAPTIVE_REACH_EXECUTOR
     (events | single | multi, for benchmarks/bench_ros_loop.py's comparison), else the node class's
-    `executor_kind` (measured per node: the controllers' is "single"), else events.
+    `executor_kind` (measured per node: the simulator and the controllers run on "events", the
+    tuner on "single": its Adapt action awaits futures, see ceps_tuner.node), else events.
     """
     kind = executor or os.environ.get(EXECUTOR_ENV, "").strip() or None
     if kind is not None and kind not in EXECUTORS:
