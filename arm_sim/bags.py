@@ -245,9 +245,6 @@ def _fast_mcap(writer) -> bool:
             and all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp")))
 
 
-_fast_mcap_real = _fast_mcap      # (for tests that switch the fast path off and on again)
-
-
 def _write_mcap_message(writer, conn, t_ns: int, data: bytes) -> None:
     """rosbags' Writer.write + McapWriter.write for a connection of this writer, the same bookkeeping
     and the same bytes (test/test_bags.py compares whole files), without their per-message checks and

@@ -22,7 +22,6 @@ from geometry_msgs.msg import Point, Vector3
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
 from adaptive_reach.msg import ArmState, EpisodeResult
@@ -107,11 +106,6 @@ def arm_state_cdr(stamp_ns: int, sim, report=None) -> bytes:
                                 sim.target if running else (math.nan, math.nan),
                                 sim.episode_id if running else 0, sim.step,
                                 report.in_goal if report is not None else sim.in_goal())
-
-
-def arm_state_msg(stamp_ns: int, sim, report=None) -> ArmState:
-    """The same ArmState as a typed message (the reset service's answer)."""
-    return deserialize_message(arm_state_cdr(stamp_ns, sim, report), ArmState)
 
 
 def joint_state_cdr(stamp_ns: int, sim) -> bytes:

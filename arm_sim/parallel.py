@@ -29,6 +29,7 @@ class SerialExecutor(cf.Executor):
 
 
 def default_jobs() -> int:
+    """The CPUs this process may run on (1 when pinned to one core)."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:

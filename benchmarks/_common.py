@@ -11,6 +11,23 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+def allowed_cpus() -> set:
+    """The CPUs this process may run on now (call it before pin_one_core)."""
+    try:
+        return set(os.sched_getaffinity(0))
+    except AttributeError:
+        return set(range(os.cpu_count() or 1))
+
+
+def unpin(cpus: set) -> bool:
+    """Let this process run on cpus again (after pin_one_core); False if it cannot."""
+    try:
+        os.sched_setaffinity(0, cpus)
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 def pin_one_core() -> str:
     """Pin this process to one CPU (the goals are per core); returns a description."""
     try:

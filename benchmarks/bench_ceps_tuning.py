@@ -17,7 +17,6 @@ Run: python benchmarks/bench_ceps_tuning.py [--samples N] [--iterations K] [--re
 """
 
 import argparse
-import os
 import time
 
 import _common
@@ -29,23 +28,6 @@ from ceps_tuner.tuning import tune
 from xcsf_policy.policy import XCSFPolicy
 
 
-def _allowed_cpus() -> set:
-    """The CPUs this process may run on now (before pinning)."""
-    try:
-        return set(os.sched_getaffinity(0))
-    except AttributeError:
-        return set(range(os.cpu_count() or 1))
-
-
-def _unpin(cpus: set) -> bool:
-    """Let this process run on cpus again (after _common.pin_one_core); False if it cannot."""
-    try:
-        os.sched_setaffinity(0, cpus)
-        return True
-    except (AttributeError, OSError):
-        return False
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=100, help="N")
@@ -53,7 +35,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=1, help="measurements of baseline and GCEPS (fastest kept)")
     ap.add_argument("--policy", default=str(_common.ROOT / "policies" / "pi_dagger.npz"))
     args = ap.parse_args()
-    cpus = _allowed_cpus()
+    cpus = _common.allowed_cpus()
     print(f"bench_ceps_tuning: {_common.pin_one_core()}, N = {args.samples}, policy {args.policy}")
     p = ArmParams()
     sets = make_target_sets(p)
@@ -88,7 +70,7 @@ def main():
     # The same GCEPS iterations on every CPU the process was given (rollouts on threads, see
     # ceps_tuner.tuning.batched_rollouts): what `tune` and `reproduce` run by default.
     g_all = None
-    if len(cpus) > 1 and _unpin(cpus):
+    if len(cpus) > 1 and _common.unpin(cpus):
         g_all = min(per_iteration("gceps", T, threads=len(cpus))[0] for _ in range(max(1, args.repeat)))
         _common.pin_one_core()
     lb, lb_eps = per_iteration("lceps", sets["B"][None])

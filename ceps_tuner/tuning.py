@@ -17,7 +17,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from arm_sim import ArmParams, rollout
+from arm_sim import ArmParams, parallel, rollout
 
 from .cem import CEMSettings
 from .protected import PROTECTED_RATIO, REFERENCE_TOLERANCE, protected_space, reference_admissible
@@ -55,10 +55,7 @@ def default_threads() -> int:
         if n < 1:
             raise ValueError(f"ADAPTIVE_REACH_THREADS must be a positive integer, got {env!r}")
         return n
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:   # no sched_getaffinity (macOS)
-        return max(1, os.cpu_count() or 1)
+    return parallel.default_jobs()
 
 
 def rollout_chunks(s: int, m: int, max_batch: int = 20000, threads: int = 1) -> list[tuple[int, int]]:

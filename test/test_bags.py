@@ -237,7 +237,7 @@ def test_fast_message_writes_give_the_files_rosbags_writes(tmp_path, episodes, m
     """EpisodeBagWriter writes messages to rosbags' MCAP storage directly (bags._write_mcap_message):
     the files must be byte for byte those of rosbags' Writer.write, chunking and index included."""
     e = episodes[1]                                      # with labels: every topic
-    real_write = bags._write_mcap_message
+    real_write, real_fast = bags._write_mcap_message, bags._fast_mcap
     fast = bags.write_episode(tmp_path / "fast" / "ep", P, e)
     calls = []
     monkeypatch.setattr(bags, "_write_mcap_message", lambda *a: calls.append(a))   # must not be used
@@ -249,7 +249,7 @@ def test_fast_message_writes_give_the_files_rosbags_writes(tmp_path, episodes, m
     # Small chunks too (the recorder's flush_every), and a flush left pending at close.
     monkeypatch.setattr(bags, "_write_mcap_message", real_write)
     for name, fast_ok in (("fast2", True), ("slow2", False)):
-        monkeypatch.setattr(bags, "_fast_mcap", bags._fast_mcap_real if fast_ok else (lambda w: False))
+        monkeypatch.setattr(bags, "_fast_mcap", real_fast if fast_ok else (lambda w: False))
         with bags.EpisodeBagWriter(tmp_path / name / "ep", P, {"episode_id": 3, "target": [0.1, 0.4]},
                                    flush_every=5, fsync=False) as w:
             w.info(1)
