@@ -57,6 +57,18 @@ _YAML_WORDS = {"true", "false", "yes", "no", "on", "off", "null", "y", "n", "~"}
 
 
 def _scalar(v) -> str:
+    return _scalar_str(v) if type(v) is str else _scalar_text(v)
+
+
+@lru_cache(maxsize=4096)
+def _scalar_str(v: str) -> str:
+    """_scalar_text of a string: a bag's metadata.yaml repeats the same names, types and QoS values in
+    every bag (~110 scalars a close, ~0.3 ms of its ~1 ms).  (Strings only: numbers such as 0.0 and
+    -0.0 are equal keys with different texts.)"""
+    return _scalar_text(v)
+
+
+def _scalar_text(v) -> str:
     if v is None:
         return "null"
     if isinstance(v, bool):

@@ -14,10 +14,12 @@ import dataclasses
 import gc
 import math
 import os
+import time
 from typing import Any, Optional
 
 import numpy as np
 import rclpy
+import rclpy.clock
 from geometry_msgs.msg import Point, Vector3
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -126,6 +128,20 @@ def command_cdr(stamp_ns: int, u, controller: str, policy_version: int = 0, epis
                 step: int = 0) -> bytes:
     """The CDR of a MuscleCommand (what the controllers publish at every step)."""
     return cdr.encode_muscle_command(stamp_ns, u, controller, policy_version, episode_id, step)
+
+
+def now_ns_function(node):
+    """A function returning node.get_clock().now().nanoseconds, cheaper on the hot path: while the
+    node's ROS clock runs on system time (no /clock override: ROSClock.ros_time_is_active false) that
+    time is CLOCK_REALTIME, which time.time_ns reads without building an rclpy Time (~2 vs ~8 us)."""
+    clock = node.get_clock()
+    active = getattr(clock, "ros_time_is_active", None)
+    if clock.clock_type != rclpy.clock.ClockType.ROS_TIME or active is None:
+        return lambda: clock.now().nanoseconds
+
+    def now_ns() -> int:
+        return clock.now().nanoseconds if clock.ros_time_is_active else time.time_ns()
+    return now_ns
 
 
 def result_msg(s: EpisodeSummary) -> EpisodeResult:

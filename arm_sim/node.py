@@ -6,8 +6,9 @@ Topics: publishes /arm/state (ArmState), /joint_states (sensor_msgs/JointState),
 Services: /arm/reset (ResetArm).
 Modes: realtime (a timer steps the plant at control_rate holding the latest command) and lockstep (each
 accepted command advances one control period and the new state is published: deterministic closed loops).
-Recording: every episode to its own bag (arm_sim.simulator.BagRecorder, on a thread of its own unless
-record_background is false); an episode's EpisodeResult is published after its last ArmState and once
+Recording: every episode to its own bag (arm_sim.recorder.RecorderProcess, a child process, unless
+record_process is false: arm_sim.simulator.BagRecorder's thread, or record_background is false:
+inline); an episode's EpisodeResult is published after its last ArmState and once
 its bag is closed and complete, so a reader of result.bag_path sees the whole episode.
 Plant parameters are declared read-only with the prefix ``plant.``.
 """
@@ -51,6 +52,9 @@ class ArmSimNode(Node):
             description="write the bags on a thread of their own (serialising, flushing and closing off "
                         "the control loop; an EpisodeResult is published once its bag is closed); "
                         "false: on the control loop (for comparison and debugging)"))
+        d("record_process", True, ParameterDescriptor(
+            description="with record_background: write the bags in a recorder process of its own (no GIL "
+                        "shared with the control loop); false: on a thread of this process"))
         d("markers", True, ParameterDescriptor(description="publish RViz markers of the arm and target"))
         d("marker_every", 5, ParameterDescriptor(description="publish markers every N steps"))
         d("idle_rate", 10.0, ParameterDescriptor(description="state publication rate when no episode runs "
@@ -61,11 +65,13 @@ class ArmSimNode(Node):
         if self.mode not in ("realtime", "lockstep"):
             raise ValueError(f"mode must be realtime or lockstep, got {self.mode!r}")
         bag_dir = self.get_parameter("bag_dir").value if self.get_parameter("record").value else None
+        self.now_ns = convert.now_ns_function(self)
         self.sim = Simulator(self.params, bag_dir=Path(bag_dir) if bag_dir else None,
-                             clock=lambda: self.get_clock().now().nanoseconds,
+                             clock=self.now_ns,
                              background=bool(self.get_parameter("record_background").value),
                              on_error=lambda message: self.get_logger().error(message),
-                             encode_states=True)
+                             encode_states=True,
+                             recorder_process=bool(self.get_parameter("record_process").value))
         self.markers = bool(self.get_parameter("markers").value)
         self.marker_every = max(1, int(self.get_parameter("marker_every").value))
 
@@ -86,6 +92,11 @@ class ArmSimNode(Node):
             if not rate > 0:
                 raise ValueError("control_rate must be positive")
             self.tick_timer = self.create_timer(1.0 / rate, self.tick_callback)
+        if getattr(self.sim.recorder, "flush_pending", None) is not None:
+            self.sim.recorder.defer = True        # batches go out after the state is published
+            # The recorder process gets a few steps per write: a loop stalled mid-episode still hands
+            # its last steps over within ~0.1 s (what a kill of this process may lose)
+            self.create_timer(0.05, self.sim.flush_records)
         idle = float(self.get_parameter("idle_rate").value)
         if idle > 0:
             self.create_timer(1.0 / idle, self.idle_callback)
@@ -119,6 +130,7 @@ class ArmSimNode(Node):
                             if self.sim.running else "reset, no episode")
         response.episode_id = int(self.sim.episode_id)
         response.state = self._publish(report, typed=True)
+        self.sim.send_records()
         return response
 
     def command_callback(self, data: bytes):
@@ -157,6 +169,7 @@ class ArmSimNode(Node):
     def _advance(self, u, controller, version):
         report = self.sim.apply(u, controller, version)
         self._publish(report)
+        self.sim.send_records()     # after the state is out: the recorder process's wake-up cannot delay it
         if report.finished is not None:
             # After the episode's last state, and once its bag is complete: at once when recording
             # inline or not at all, else from the recorder's thread (rclpy's publish is thread-safe).
@@ -177,7 +190,7 @@ class ArmSimNode(Node):
         if report is not None and report.state_cdr is not None and self.sim.running:
             stamp_ns, data = report.stamp_ns, report.state_cdr
         else:
-            stamp_ns = self.get_clock().now().nanoseconds
+            stamp_ns = self.now_ns()
             data = convert.arm_state_cdr(stamp_ns, self.sim, report)
         self.state_pub.publish(data)
         # JointState and markers are for viewers (RViz, Foxglove, a recorder); the episode bags record

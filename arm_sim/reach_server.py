@@ -84,6 +84,7 @@ class ReachServer:
         self._on_result = on_result
         self._finalize = finalize
         self.active: Optional[_Active] = None
+        self._now_ns = convert.now_ns_function(node)
         self._goal_outcomes: dict = {}
         self.last_state_episode = 0
         self.last_result_episode = -1
@@ -271,7 +272,7 @@ class ReachServer:
             return
         act.last_step = step
         u = np.clip(np.asarray(act.command(state), dtype=float), 0.0, 1.0)
-        self.command_pub.publish(convert.command_cdr(self.node.get_clock().now().nanoseconds, u,
+        self.command_pub.publish(convert.command_cdr(self._now_ns(), u,
                                                      act.controller, self._version(), act.episode_id, step))
         now = time.monotonic()
         if act.goal_handle is not None and (step == 0 or now - act.last_feedback >= FEEDBACK_PERIOD):

@@ -4,7 +4,8 @@ No ROS here: the node converts messages to the numpy values these methods take a
 starts at reset(target); every accepted command advances one control period (params.dt_control); the
 episode ends on the first entry into the goal set, at T_max, or when another reset pre-empts it.  Each
 episode is recorded to its own bag folder (arm_sim.bags) when a bag directory is set, by a BagRecorder:
-on a thread of its own by default, so serialising, flushing and closing bags stay off the control loop.
+on a thread of its own by default, so serialising, flushing and closing bags stay off the control loop,
+or (recorder_process, the node's default) by arm_sim.recorder.RecorderProcess in a child process.
 """
 
 from __future__ import annotations
@@ -295,12 +296,15 @@ class Simulator:
     encode_states: encode each recorded state's ArmState CDR here (StepReport.state_cdr) and hand the
     bytes to the recorder: for a caller that publishes them (the node), so a state is encoded once,
     not once to publish and again on the recorder's thread.
+    recorder_process: with background, write the bags in a child process (arm_sim.recorder.
+    RecorderProcess: the same bags, no GIL shared with the loop) instead of on a thread.
     """
 
     def __init__(self, params: ArmParams, bag_dir: Optional[str | Path] = None,
                  clock: Optional[Callable[[], int]] = None, bag_prefix: str = "sim",
                  background: bool = True, fsync: bool = False,
-                 on_error: Optional[Callable[[str], None]] = None, encode_states: bool = False):
+                 on_error: Optional[Callable[[str], None]] = None, encode_states: bool = False,
+                 recorder_process: bool = False):
         self.params = params
         self.encode_states = bool(encode_states)
         self.bag_dir = Path(bag_dir) if bag_dir else None
@@ -322,8 +326,12 @@ class Simulator:
         self.missed_deadlines = 0
         self.refused = 0
         self.last_refusal = ""
-        self.recorder = (BagRecorder(params, background=background, fsync=fsync, on_error=on_error)
-                         if self.bag_dir is not None else None)
+        self.recorder = None
+        if self.bag_dir is not None and background and recorder_process:
+            from .recorder import RecorderProcess
+            self.recorder = RecorderProcess(params, fsync=fsync, on_error=on_error)
+        elif self.bag_dir is not None:
+            self.recorder = BagRecorder(params, background=background, fsync=fsync, on_error=on_error)
         self._recording = False       # the running episode has a bag
         self.bag_path = ""
 
@@ -448,6 +456,20 @@ class Simulator:
         self._recording = False
         self.running = False
         return summary, closed
+
+    def send_records(self) -> None:
+        """With a RecorderProcess told to defer (recorder.defer): hand it a due batch of records now
+        (the node calls this once a step's state is published)."""
+        send = getattr(self.recorder, "send_batch", None)
+        if send is not None:
+            send()
+
+    def flush_records(self) -> None:
+        """Hand records the recorder holds in this process to its writer if they waited long enough
+        (RecorderProcess batches a few steps per write; call this from a timer)."""
+        flush = getattr(self.recorder, "flush_pending", None)
+        if flush is not None:
+            flush()
 
     def refuse(self, reason: str) -> None:
         self.refused += 1

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Episode recording and the simulator's hot path: Simulator.apply per step with recording off, inline as
 before (serialise + write on the loop, fsync every 20-message chunk; the close now adds one fsync),
-inline without fsync, and on the BagRecorder's thread (the node's default).
+inline without fsync, on the BagRecorder's thread, and in a recorder process (arm_sim.recorder, the
+node's default; its CPU figure is this process's only).
 
 Each episode: reset, --steps steps paced at --period-ms (sleeping between steps releases the GIL, as
 rclpy's wait does, so the writer thread works in the gaps), end_episode; the next reset follows once
@@ -38,6 +39,7 @@ MODES = {   # name: (Simulator keyword arguments or None: no recording, messages
     "inline + fsync per chunk (before)": (dict(background=False, fsync=True), 20),
     "inline, no fsync": (dict(background=False, fsync=False), 20),
     "background": (dict(background=True, fsync=False), 20),
+    "process": (dict(background=True, fsync=False, recorder_process=True), 20),
 }
 
 

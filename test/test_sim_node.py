@@ -202,3 +202,26 @@ def test_startup_objects_are_frozen_out_of_the_collectors_reach():
         assert all(not any(o is k for o in gc.get_objects(generation=2)) for k in keep[:5])
     finally:
         gc.unfreeze()
+
+
+def test_the_hot_path_clock_is_the_node_s_clock(ros_context):
+    """convert.now_ns_function reads the node's ROS clock: system time while no /clock override is
+    active (time.time_ns, between two get_clock().now() calls), the override's time (0 until a /clock
+    message) with use_sim_time."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from arm_sim import convert
+    wall = rclpy.create_node("clock_test_wall")
+    sim_time = rclpy.create_node("clock_test_sim", parameter_overrides=[Parameter("use_sim_time", value=True)])
+    try:
+        now_ns = convert.now_ns_function(wall)
+        for _ in range(100):
+            a = wall.get_clock().now().nanoseconds
+            b = now_ns()
+            c = wall.get_clock().now().nanoseconds
+            assert a <= b <= c
+        assert sim_time.get_clock().ros_time_is_active
+        assert convert.now_ns_function(sim_time)() == sim_time.get_clock().now().nanoseconds == 0
+    finally:
+        wall.destroy_node()
+        sim_time.destroy_node()
