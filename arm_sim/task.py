@@ -101,11 +101,25 @@ def grid_test_targets(p: ArmParams) -> np.ndarray:
     return xy[keep]
 
 
+def interleaved_test_targets(p: ArmParams) -> np.ndarray:
+    """The set W (80 targets): T's joint grid shifted by half a cell in both joints, with T's rule
+    (q2 > 10 deg, y > 0).  Every W target lies between T targets (>= 3.4 cm from each), so W gives
+    learning data over the whole workspace that is disjoint from T (issue 7)."""
+    q1 = np.linspace(p.q_min[0], p.q_max[0], 10)
+    q2 = np.linspace(p.q_min[1], p.q_max[1], 12)
+    q1, q2 = (q1[:-1] + q1[1:]) / 2, (q2[:-1] + q2[1:]) / 2
+    qq = np.stack(np.meshgrid(q1, q2, indexing="ij"), axis=-1).reshape(-1, 2)
+    xy = hand_position(p, qq)
+    keep = (qq[:, 1] > math.radians(10.0)) & (xy[:, 1] > 0.0)
+    return xy[keep]
+
+
 def make_target_sets(p: Optional[ArmParams] = None) -> dict[str, np.ndarray]:
-    """The target sets in m: {'L': (50, 2), 'T': (94, 2), 'A': (2,), 'B': (2,)}.
+    """The target sets in m: {'L': (50, 2), 'T': (94, 2), 'W': (80, 2), 'A': (2,), 'B': (2,)}.
 
     L is read from the shipped data file (the draw of generate_learning_targets with LEARNING_SEED);
-    T is computed from the joint grid; A and B are the paper's adaptation targets.
+    T is computed from the joint grid; W from the same grid shifted half a cell (ours: learning
+    targets over the whole workspace, disjoint from T); A and B are the paper's adaptation targets.
     """
     p = p or ArmParams()
     with open(TARGET_FILE, encoding="utf-8") as fh:
@@ -113,7 +127,7 @@ def make_target_sets(p: Optional[ArmParams] = None) -> dict[str, np.ndarray]:
     learning = np.asarray(data["L"], dtype=float)
     if learning.shape != (50, 2):
         raise ValueError(f"{TARGET_FILE}: L must hold 50 targets, found shape {learning.shape}")
-    return {"L": learning, "T": grid_test_targets(p),
+    return {"L": learning, "T": grid_test_targets(p), "W": interleaved_test_targets(p),
             "A": np.array(TARGET_A), "B": np.array(TARGET_B)}
 
 
@@ -128,14 +142,14 @@ def write_target_file(p: ArmParams, path: Path = TARGET_FILE) -> None:
 
 
 def parse_targets(p: ArmParams, spec: str) -> tuple[str, np.ndarray]:
-    """A target spec 'L', 'T', 'A', 'B' or 'X,Y' (m) -> (name, (M, 2) array); ValueError if bad."""
+    """A target spec 'L', 'T', 'W', 'A', 'B' or 'X,Y' (m) -> (name, (M, 2) array); ValueError if bad."""
     sets = make_target_sets(p)
     if spec in sets:
         return spec, np.array(sets[spec], ndmin=2)
     try:
         xy = np.array([float(v) for v in spec.split(",")])
     except ValueError:
-        raise ValueError(f"target spec {spec!r} is neither L, T, A, B nor 'X,Y'") from None
+        raise ValueError(f"target spec {spec!r} is neither L, T, W, A, B nor 'X,Y'") from None
     if xy.shape != (2,):
         raise ValueError(f"target spec {spec!r}: expected two numbers 'X,Y'")
     return spec, check_targets(p, xy)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--targets", default="L", help="L, T, A, B or X,Y")
+    p.add_argument("--targets", default="L", help="L, T, W, A, B or X,Y")
     p.add_argument("--out", default="bags/demos_L", help="output folder of episode bags")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="dask.distributed scheduler address (optional)")

@@ -8,7 +8,7 @@ import numpy as np
 
 def add_arguments(p) -> None:
     p.add_argument("--controller", required=True, help="policy:FILE or nops")
-    p.add_argument("--targets", default="L", help="L, T, A, B or X,Y")
+    p.add_argument("--targets", default="L", help="L, T, W, A, B or X,Y")
     p.add_argument("--json", help="per-target results (target, J, reached, duration, effort, commands)")
     p.add_argument("--map", help="performance map PNG over the workspace (dense target grid)")
     p.add_argument("--relative-to", help="with --map: draw controller minus this reference (policy:FILE|nops)")

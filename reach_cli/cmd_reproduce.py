@@ -7,12 +7,15 @@ Stages (each shows progress), re-planning nothing that is shipped:
  3. DAgger, round by round, from the shipped relabelled states (bags/dagger_L/round_NN): round r is a
     policy trained on the demonstrations plus rounds 1..r; the best round (success on L, then J) is
     "the DAgger policy" of the later stages.
- 4. Experiment 1: NOPS, pi_theta0 and the DAgger policy on L and T; maps; hand paths and speeds.
- 5. Experiment 2: adaptation to A and to B: LCEPS (the paper's binary mask), LCEPS-share (ours) and
+ 4. The workspace policy (ours, issue 7): relative inputs, a population of 2,000, the demonstrations of
+    L and of W (targets between T's) and DAgger labels over L and W, round by round; T held out.
+ 5. Experiment 1: NOPS, pi_theta0, the DAgger policy and the workspace policy on L and T; maps; hand
+    paths and speeds.
+ 6. Experiment 2: adaptation to A and to B: LCEPS (the paper's binary mask), LCEPS-share (ours) and
     GCEPS with that target alone; the target and L before/after; relative maps.
- 6. Experiment 3: adaptation over the workspace: GCEPS over T vs LCEPS sweeping T vs active LCEPS, from
+ 7. Experiment 3: adaptation over the workspace: GCEPS over T vs LCEPS sweeping T vs active LCEPS, from
     the DAgger policy and from pi_theta0, at equal episode budgets; J over T and L against tuning time.
- 7. The timing table and the report.
+ 8. The timing table and the report.
 
 Every budget is counted in iterations (never wall time), so a rerun with the same seed gives the same
 numbers; the wall times are measured and reported beside them.
@@ -35,19 +38,25 @@ import numpy as np
 #: breaks L at 0.01; a mean that raises L's J anyway is undone, see ceps_tuner.tuning.tune). Measured
 #: over seeds 0-4 from the shipped and the retrained DAgger policy (issue 5), 0.1 closed 65-102 % of the
 #: A and B gaps (0.01: 57-67 % on B from the retrained policy; 0.03: one run of six at 22-29 %).
+#: workspace_*: the workspace policy's XCSF (population, iterations, error gain of its relative inputs;
+#: workspace_rounds: how many shipped DAgger rounds it uses, all when absent).
 PROFILES = {
     "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share", "lceps-exclusive"),
               "exp3_gceps_iterations": 2, "samples": 100,
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
-              "protected_sigma2_init": 0.1},
+              "protected_sigma2_init": 0.1,
+              "workspace_population": 2000, "workspace_iterations": 400_000, "workspace_error_gain": 6.0},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
               "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.1,
-              "exp3_stride": 8},
+              "exp3_stride": 8,
+              "workspace_population": 400, "workspace_iterations": 40_000, "workspace_error_gain": 6.0,
+              "workspace_rounds": 1},
     "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
               "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
-              "protected_sigma2_init": 0.1},
+              "protected_sigma2_init": 0.1,
+              "workspace_population": 2000, "workspace_iterations": 1_000_000, "workspace_error_gain": 6.0},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
 EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-protected", "lceps", "protected"),
@@ -74,8 +83,9 @@ def _strip(d: dict) -> dict:
 class _Trainer:
     """XCSF training with a progress bar; every call seeded the same way (reproducible)."""
 
-    def __init__(self, p, iterations, seed):
+    def __init__(self, p, iterations, seed, settings=None, population=None):
         self.p, self.iterations, self.seed = p, iterations, seed
+        self.settings, self.population = settings, population
 
     def __call__(self, episodes, label):
         from arm_sim.progress import Progress
@@ -86,8 +96,13 @@ class _Trainer:
             bar.setdefault("b", Progress(total, label)).update(i)
 
         t0 = time.perf_counter()
-        pol = train_policy(self.p, episodes, iterations=self.iterations,
-                           rng=np.random.default_rng(self.seed), progress=progress)
+        xp = None
+        if self.population is not None:
+            from dataclasses import replace
+            from xcsf_policy.policy import xcsf_params_for
+            xp = replace(xcsf_params_for("default"), max_population=self.population)
+        pol = train_policy(self.p, episodes, iterations=self.iterations, settings=self.settings,
+                           xcsf_params=xp, rng=np.random.default_rng(self.seed), progress=progress)
         if "b" in bar:
             bar["b"].close()
         return pol, time.perf_counter() - t0
@@ -111,7 +126,7 @@ def run(args) -> int:
     res: dict = {"profile": args.profile, "seed": args.seed, "params": p.to_dict(), "settings": prof,
                  "versions": _versions()}
     timing: dict = {}
-    n = 7
+    n = 8
     t_start = time.perf_counter()
 
     _stage(1, n, "NOPS on L and T from the shipped demonstrations (bags/demos_L, bags/demos_T)")
@@ -139,20 +154,26 @@ def run(args) -> int:
     rounds, pid, timing["train_dagger_s"] = _dagger_rounds(root, p, demos, pi0, L, T, nops, train)
     res["dagger_rounds"] = rounds
 
-    _stage(4, n, "experiment 1: NOPS and the policies on L and T, maps, paths and speeds")
-    res["experiment1"], timing["policy_per_trajectory_s"] = _experiment1(p, pi0, pid, L, T, nops, prof, out)
+    _stage(4, n, f"the workspace policy (ours): relative inputs, population {prof['workspace_population']}, "
+                 "the L and W demonstrations (bags/demos_W) and DAgger labels over L and W (bags/dagger_LW)")
+    res["workspace_rounds"], pws, timing["train_workspace_s"] = _workspace_rounds(root, p, sets, nops, prof,
+                                                                                  args.seed)
 
-    _stage(5, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['exp2_iterations']} iterations each)")
+    _stage(5, n, "experiment 1: NOPS and the policies on L and T, maps, paths and speeds")
+    res["experiment1"], timing["policy_per_trajectory_s"] = _experiment1(p, pi0, pid, L, T, nops, prof, out,
+                                                                         workspace=pws)
+
+    _stage(6, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['exp2_iterations']} iterations each)")
     res["experiment2"], timing["tuning_exp2_s"] = _experiment2(p, pid, pi0, sets, nops, prof, args.seed, out)
 
-    _stage(6, n, f"experiment 3: GCEPS vs LCEPS vs active LCEPS over T "
+    _stage(7, n, f"experiment 3: GCEPS vs LCEPS vs active LCEPS over T "
                  f"({prof['exp3_gceps_iterations']} GCEPS iterations and the same episodes for LCEPS)")
     res["experiment3"], timing["tuning_exp3_s"] = _experiment3(p, pid, pi0, L, T, nops, prof, args.seed, out)
 
     timing["ratio_nops_to_policy"] = timing["nops_per_trajectory_s"] / timing["policy_per_trajectory_s"]
     timing["total_s"] = time.perf_counter() - t_start
     res["timing"] = timing
-    _stage(7, n, f"report: {out / 'report.md'}")
+    _stage(8, n, f"report: {out / 'report.md'}")
     write_json(out / "results.json", res)
     (out / "report.md").write_text(_report(res), encoding="utf-8")
     print(f"wrote {out / 'report.md'}, {out / 'results.json'} and the figures "
@@ -226,7 +247,54 @@ def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
     return rounds, candidates[best][1], wall_total
 
 
-def _experiment1(p, pi0, pid, L, T, nops, prof, out):
+def _workspace_rounds(root, p, sets, nops, prof, seed):
+    """Ours (issue 7): the workspace policy. XCSF with relative inputs (hand-to-target error) and a
+    larger population, trained on the NOPS demonstrations of L and W (bags/demos_W, targets between
+    T's) plus the shipped DAgger labels over L and W (bags/dagger_LW/round_NN), round r retrained from
+    scratch on rounds 1..r; the best round on the learning targets L and W (success, then J) is the
+    workspace policy. T stays held out. Returns (rounds, policy, training wall time); ([], None, 0)
+    when bags/demos_W is not there."""
+    from arm_sim import bags
+    from reach_cli.evaluation import evaluate_policy
+    from xcsf_policy.policy import PolicySettings
+    w_dir = root / "bags" / "demos_W"
+    if not w_dir.exists():
+        print("  bags/demos_W is not there: no workspace policy in this run", flush=True)
+        return [], None, 0.0
+    L, W, T = sets["L"], sets["W"], sets["T"]
+    demos = (bags.read_episodes(root / "bags" / "demos_L", complete_only=True)
+             + bags.read_episodes(w_dir, complete_only=True))
+    train = _Trainer(p, prof["workspace_iterations"], seed,
+                     settings=PolicySettings(inputs="relative", error_gain=prof["workspace_error_gain"]),
+                     population=prof["workspace_population"])
+    dirs = sorted((root / "bags" / "dagger_LW").glob("round_[0-9][0-9]"))[:prof.get("workspace_rounds")]
+    relabels, rounds, candidates, wall_total = [], [], [], 0.0
+    for r in range(len(dirs) + 1):
+        if r:
+            relabels += bags.read_episodes(dirs[r - 1])
+        states = int(sum(len(e.labels) for e in relabels))
+        pol, wall = train(demos + relabels, f"workspace policy, round {r} ({states} relabelled states)")
+        wall_total += wall
+        ev = {k: evaluate_policy(pol, sets[k], record=False) for k in ("L", "W", "T")}
+        row = {"round": r, "relabelled_states": states, "train_s": wall,
+               **{k: _strip(v) for k, v in ev.items()}, "L_J_vs_nops": ev["L"]["J_mean"] / nops["L"]["J_mean"]}
+        if "T" in nops:
+            row["T_J_gap_to_nops"] = _gap_to_nops([e["J"] for e in ev["T"]["episodes"]], nops["T"])
+        nl, nw = len(L), len(W)
+        row["learning_success"] = (ev["L"]["success"] * nl + ev["W"]["success"] * nw) / (nl + nw)
+        row["learning_J"] = (ev["L"]["J_mean"] * nl + ev["W"]["J_mean"] * nw) / (nl + nw)
+        rounds.append(row)
+        candidates.append(pol)
+        print(f"  workspace round {r}: L {100 * ev['L']['success']:.0f} % J {ev['L']['J_mean']:+.5f} | "
+              f"W {100 * ev['W']['success']:.0f} % | T (held out) {100 * ev['T']['success']:.0f} % "
+              f"J {ev['T']['J_mean']:+.5f}", flush=True)
+    best = max(range(len(rounds)), key=lambda i: (rounds[i]["learning_success"], -rounds[i]["learning_J"]))
+    for i, rr in enumerate(rounds):
+        rr["chosen"] = i == best
+    return rounds, candidates[best], wall_total
+
+
+def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None):
     from arm_sim import rollout
     from reach_cli.evaluation import evaluate_policy, workspace_grid
     from reach_cli.plots import paths_and_speeds, performance_map
@@ -234,7 +302,8 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
     if "T" in nops:
         exp1["nops_T"] = _strip(nops["T"])
     episodes = {}
-    for name, pol in (("pi0", pi0), ("dagger", pid)):
+    policies = [("pi0", pi0), ("dagger", pid)] + ([("workspace", workspace)] if workspace is not None else [])
+    for name, pol in policies:
         for tname, tg in (("L", L), ("T", T)):
             ev = evaluate_policy(pol, tg, record=tname == "L")   # paths and speeds are drawn for L only
             exp1[f"{name}_{tname}"] = _strip(ev)
@@ -243,7 +312,7 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
         if tname in nops:
             idx = nops[tname].get("indices", list(range(len(nops[tname]["episodes"]))))
             ref = np.array([e["J"] for e in nops[tname]["episodes"]])
-            for name in ("pi0", "dagger"):
+            for name, _ in policies:
                 J = np.array([e["J"] for e in episodes[(name, tname)]])[idx]
                 exp1[f"{name}_{tname}"]["J_vs_nops"] = float(J.mean() / ref.mean())
                 exp1[f"{name}_{tname}"]["J_gap_to_nops"] = float(J.mean() - ref.mean())
@@ -251,11 +320,14 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out):
                     {"target": episodes[(name, tname)][idx[i]]["target"], "J": float(J[i]), "nops_J": float(ref[i])}
                     for i in np.argsort(ref - J)[:5]]
     grid = workspace_grid(p, prof["grid"])
-    maps = {name: rollout(p, pol, grid).J for name, pol in (("pi0", pi0), ("dagger", pid))}
+    maps = {name: rollout(p, pol, grid).J for name, pol in policies}
     for name in maps:
         performance_map(p, grid, maps[name], out / f"map_{name}.png", f"{name}: J over the workspace", learning=L)
     performance_map(p, grid, maps["dagger"] - maps["pi0"], out / "map_dagger_minus_pi0.png",
                     "DAgger minus plain cloning", learning=L, relative=True, label="J difference")
+    if "workspace" in maps:
+        performance_map(p, grid, maps["workspace"] - maps["pi0"], out / "map_workspace_minus_pi0.png",
+                        "workspace policy minus plain cloning", learning=L, relative=True, label="J difference")
     if "T" in nops and nops["T"]["complete"]:
         performance_map(p, T, [e["J"] for e in nops["T"]["episodes"]], out / "map_nops.png",
                         "NOPS: J over the workspace (T)", learning=L)
@@ -425,8 +497,9 @@ def _report(r: dict) -> str:
     nt = r["nops"].get("T", {})
     nops_t_label = "NOPS" if nt.get("complete") else f"NOPS (on {nt.get('n', 0)} of 94 targets)"
     for key, label in (("nops_L", "NOPS"), ("pi0_L", "pi_theta0 (plain cloning, the paper)"),
-                       ("dagger_L", "DAgger policy"), ("nops_T", nops_t_label), ("pi0_T", "pi_theta0"),
-                       ("dagger_T", "DAgger policy")):
+                       ("dagger_L", "DAgger policy"), ("workspace_L", "workspace policy (ours)"),
+                       ("nops_T", nops_t_label), ("pi0_T", "pi_theta0"), ("dagger_T", "DAgger policy"),
+                       ("workspace_T", "workspace policy (T held out)")):
         if key in e1:
             ratio = e1[key].get("J_vs_nops", 1.0 if key.startswith("nops") else float("nan"))
             gap = e1[key].get("J_gap_to_nops", 0.0 if key.startswith("nops") else float("nan"))
@@ -450,6 +523,21 @@ def _report(r: dict) -> str:
         lines.append(f"| {rr['round']} | {rr['relabelled_states']} | {100 * rr['L']['success']:.0f} % | "
                      f"{rr['L_J_vs_nops']:.2f} | {100 * rr['T']['success']:.0f} % | {tj} | "
                      f"{'yes' if rr['chosen'] else ''} |")
+    if r.get("workspace_rounds"):
+        lines += ["", "## The workspace policy (ours): relative inputs, L and W, DAgger over L and W", "",
+                  f"XCSF with the hand-to-target error as its first inputs (gain {s['workspace_error_gain']}) and "
+                  f"a population of {s['workspace_population']}, trained on the NOPS demonstrations of L and of W "
+                  "(80 targets between T's, bags/demos_W) plus the relabelled states of rounds 1..r over L and W "
+                  "(bags/dagger_LW), each round retrained from scratch. Chosen on the learning targets (L and W); "
+                  "T is never trained on.", "",
+                  "| round | relabelled states | L success | L J / NOPS | W success | T success (held out) | "
+                  "T J − NOPS J | chosen |", "|---|---|---|---|---|---|---|---|"]
+        for rr in r["workspace_rounds"]:
+            tj = f"{rr['T_J_gap_to_nops']:+.5f}" if "T_J_gap_to_nops" in rr else "-"
+            lines.append(f"| {rr['round']} | {rr['relabelled_states']} | {100 * rr['L']['success']:.0f} % | "
+                         f"{rr['L_J_vs_nops']:.2f} | {100 * rr['W']['success']:.0f} % | "
+                         f"{100 * rr['T']['success']:.0f} % | {tj} | {'yes' if rr['chosen'] else ''} |")
+        lines += ["", "![workspace map](map_workspace.png) ![workspace minus pi0](map_workspace_minus_pi0.png)"]
     lines += ["", "## Experiment 2: adaptation to a new target (Table II)", "",
               "From the DAgger policy. LCEPS is the paper's (binary mask: every classifier that matched the "
               "target's episode); LCEPS-SHARE (ours) weights each classifier by its share of matches "
@@ -498,7 +586,8 @@ def _report(r: dict) -> str:
         lines.append(f"| NOPS per closed-loop trajectory (T) | {t['nops_per_trajectory_T_s']:.2f} s |")
     lines += [f"| policy per trajectory (batched over L) | {1e3 * t['policy_per_trajectory_s']:.2f} ms |",
               f"| ratio NOPS / policy | {t['ratio_nops_to_policy']:.0f}x |",
-              f"| XCSF training, plain / all DAgger rounds | {t['train_plain_s']:.1f} s / {t['train_dagger_s']:.1f} s |",
+              f"| XCSF training, plain / all DAgger rounds / all workspace rounds | {t['train_plain_s']:.1f} s / "
+              f"{t['train_dagger_s']:.1f} s / {t.get('train_workspace_s', 0.0):.1f} s |",
               f"| tuning, experiment 2 / experiment 3 | {t['tuning_exp2_s']:.0f} s / {t['tuning_exp3_s']:.0f} s |",
               f"| whole run | {t['total_s']:.0f} s |", "",
               f"Versions: {r['versions']}.", ""]

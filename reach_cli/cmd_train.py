@@ -1,5 +1,6 @@
-"""adaptive-reach train --bags bags/demos_L --out policies/pi0.npz [--profile paper] [--iterations N]
-[--seed S] [--dagger ROUNDS]: an XCSF policy from demonstration bags (optionally DAgger rounds)."""
+"""adaptive-reach train --bags bags/demos_L [MORE ...] --out policies/pi0.npz [--profile paper]
+[--iterations N] [--population N] [--inputs absolute|relative] [--seed S] [--dagger ROUNDS]: an XCSF
+policy from demonstration bags (optionally DAgger rounds on the demonstrations' targets)."""
 
 from __future__ import annotations
 
@@ -7,11 +8,17 @@ import time
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--bags", default="bags/demos_L", help="demonstration bags (folder of episode bags)")
+    p.add_argument("--bags", nargs="+", default=["bags/demos_L"],
+                   help="one or more folders of episode bags: demonstrations and relabelled states")
     p.add_argument("--out", default="policies/pi0.npz", help="policy file to write")
     p.add_argument("--profile", default="default", choices=["default", "paper"],
                    help="XCSF settings: default (what measures best) or paper (Marin & Sigaud's)")
     p.add_argument("--iterations", type=int, default=None, help="learning iterations (profile default)")
+    p.add_argument("--population", type=int, default=None,
+                   help="XCSF's largest population (profile default: 500 / the paper's)")
+    p.add_argument("--inputs", choices=["absolute", "relative"], default="absolute",
+                   help="the policy's first two inputs: the target (the paper's) or the hand-to-target error")
+    p.add_argument("--error-gain", type=float, default=None, help="gain on the error (--inputs relative)")
     p.add_argument("--seed", type=int, default=0, help="seed of the learner")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: the planner relabels the states the policy visits")
@@ -25,12 +32,22 @@ def run(args) -> int:
 
     from arm_sim import ArmParams, bags
     from arm_sim.progress import Progress
-    from xcsf_policy.policy import train_policy
+    from dataclasses import replace
 
-    episodes = bags.read_episodes(args.bags, complete_only=True)
-    if not episodes:
-        raise ValueError(f"no complete episodes in {args.bags}")
+    from xcsf_policy.policy import PolicySettings, train_policy, xcsf_params_for
+
+    episodes = []
+    for folder in args.bags:   # finished demonstrations and relabelled states (DAgger's bags)
+        found = [e for e in bags.read_episodes(folder) if e.complete or e.labels is not None]
+        if not found:
+            raise ValueError(f"no complete or relabelled episodes in {folder}")
+        episodes += found
     p = episodes[0].params() or ArmParams()
+    settings = PolicySettings(inputs=args.inputs, **({} if args.error_gain is None
+                                                      else {"error_gain": args.error_gain}))
+    xp = xcsf_params_for(args.profile)
+    if args.population is not None:
+        xp = replace(xp, max_population=args.population)
     rng = np.random.default_rng(args.seed)
     if args.dagger > 0:
         from arm_sim.parallel import default_jobs
@@ -44,7 +61,8 @@ def run(args) -> int:
         out = run_dagger(p, episodes, rounds=args.dagger, profile=args.profile, iterations=args.iterations,
                          seed=args.seed, jobs=default_jobs() if args.jobs is None else args.jobs,
                          relabel_out=args.relabel_out or str(args.out) + ".relabelled",
-                         max_states=args.max_states, on_round=report)
+                         max_states=args.max_states, on_round=report, settings=settings,
+                         xcsf_params=xp)
         policy = out.policy
         print(f"  kept round {policy.provenance['dagger_best_round']} (best success on L, then mean J)")
     else:
@@ -58,7 +76,8 @@ def run(args) -> int:
 
         t0 = time.perf_counter()
         policy = train_policy(p, episodes, profile=args.profile, iterations=args.iterations, rng=rng,
-                              progress=progress, provenance={"bags": str(args.bags), "seed": args.seed})
+                              progress=progress, settings=settings, xcsf_params=xp,
+                              provenance={"bags": [str(b) for b in args.bags], "seed": args.seed})
         if "bar" in bar:
             bar["bar"].close()
         policy.provenance["train_time_s"] = time.perf_counter() - t0

@@ -12,7 +12,7 @@ def add_arguments(p) -> None:
     from ceps_tuner.protected import PROTECTED_RATIO
     p.add_argument("--method", default="lceps", choices=["lceps", "gceps", "lceps-active"])
     p.add_argument("--policy", default="policies/pi0.npz", help="policy file to start from")
-    p.add_argument("--targets", default="B", help="A, B, L, T or X,Y")
+    p.add_argument("--targets", default="B", help="A, B, L, T, W or X,Y")
     p.add_argument("--iterations", type=int, default=0, help="CEPS iterations (0: use --time-limit)")
     p.add_argument("--time-limit", type=float, default=0.0, help="tuning wall time in seconds")
     p.add_argument("--out", required=True, help="tuned policy file")

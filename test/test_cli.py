@@ -18,6 +18,22 @@ def test_plan_json_holds_the_contract_fields(tmp_path, capsys):
     assert "J=" in capsys.readouterr().out
 
 
+def test_train_takes_several_bag_folders_and_the_input_settings(tmp_path, capsys):
+    from arm_sim import bags
+    from xcsf_policy.policy import XCSFPolicy
+    out = tmp_path / "ws.npz"
+    relabelled = ROOT / "bags" / "dagger_L" / "round_01"
+    assert main(["train", "--bags", str(ROOT / "bags" / "demos_L"), str(ROOT / "bags" / "demos_W"), str(relabelled),
+                 "--out", str(out), "--iterations", "3000", "--population", "80", "--inputs", "relative",
+                 "--error-gain", "5"]) == 0
+    pol = XCSFPolicy.load(out)
+    assert pol.settings.inputs == "relative" and pol.settings.error_gain == 5.0
+    n_relabelled = len(bags.read_episodes(relabelled))
+    assert pol.model.params.max_population == 80 and pol.provenance["episodes"] == 130 + n_relabelled
+    assert f"from {130 + n_relabelled} episodes" in capsys.readouterr().out
+    assert main(["train", "--bags", str(tmp_path / "nothing"), "--out", str(out)]) == 1
+
+
 def test_evaluate_json_and_map(tmp_path, capsys):
     out, png = tmp_path / "ev.json", tmp_path / "map.png"
     policy = ROOT / "policies" / "pi_dagger.npz"
@@ -82,6 +98,11 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     chosen = [r for r in d["dagger_rounds"] if r["chosen"]]
     assert len(chosen) == 1 and chosen[0]["L"]["success"] >= d["dagger_rounds"][0]["L"]["success"]
     assert d["experiment1"]["dagger_L"]["success"] > 0.8
+    # the workspace policy (issue 7): trained on L and W, round by round, T held out and reported
+    ws = d["workspace_rounds"]
+    assert ws and [r["round"] for r in ws] == list(range(len(ws))) and sum(r["chosen"] for r in ws) == 1
+    assert {"L", "W", "T"} <= set(ws[0]) and ws[0]["W"]["n"] == 80 and ws[0]["T"]["n"] == 94
+    assert {"workspace_L", "workspace_T"} <= set(d["experiment1"])
     assert {f"{m}_{t}" for m in ("lceps", "lceps-protected", "lceps-share", "lceps-exclusive", "gceps")
             for t in "AB"} | {"nops"} == set(d["experiment2"])
     runs = d["experiment3"]["runs"]
@@ -95,10 +116,12 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
         assert r["episodes"] <= d["experiment3"]["episodes_per_run"] + d["settings"]["samples"] + 2 + \
             d["experiment3"]["targets"]
     for png in ("map_pi0.png", "map_dagger.png", "map_dagger_minus_pi0.png", "paths_speeds.png",
+                "map_workspace.png", "map_workspace_minus_pi0.png",
                 "cost_vs_time.png", "map_lceps_B_minus_dagger.png", "map_gceps_A_minus_dagger.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     report = (out / "report.md").read_text()
     assert "Experiment 1" in report and "Table II" in report and "Fig. 7" in report and "round by round" in report
+    assert "The workspace policy" in report
 
 
 def test_an_iteration_without_costs_reads_as_skipped():

@@ -239,12 +239,17 @@ def test_hill_law_activation_dynamics_and_torques():
 
 def test_target_sets_counts_and_reachability():
     sets = make_target_sets(P)
-    assert sets["L"].shape == (50, 2) and sets["T"].shape == (94, 2)
+    assert sets["L"].shape == (50, 2) and sets["T"].shape == (94, 2) and sets["W"].shape == (80, 2)
     np.testing.assert_allclose(sets["A"], [0.20, 0.50])
     np.testing.assert_allclose(sets["B"], [-0.30, 0.50])
-    for name in ("L", "T"):
+    for name in ("L", "T", "W"):
         assert np.all(reachable(P, sets[name]))
-    assert np.all(sets["T"][:, 1] > 0)
+    assert np.all(sets["T"][:, 1] > 0) and np.all(sets["W"][:, 1] > 0)
+    # W lies between T's targets: no W target within 3 cm of a T target, and it spans the same region.
+    gap = np.linalg.norm(sets["W"][:, None] - sets["T"][None], axis=2).min()
+    assert gap > 0.03
+    assert np.all(np.abs(sets["W"].min(axis=0) - sets["T"].min(axis=0)) < 0.1)
+    assert np.all(np.abs(sets["W"].max(axis=0) - sets["T"].max(axis=0)) < 0.1)
     # The shipped L file is the documented draw.
     regen = task_mod.generate_learning_targets(P, np.random.default_rng(task_mod.LEARNING_SEED))
     np.testing.assert_array_equal(regen, sets["L"])

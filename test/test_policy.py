@@ -44,6 +44,57 @@ def test_features_normalise_by_the_workspace_and_velocity_bound():
     assert np.all(np.abs(xt[:, 0:2]) <= 1.0 + 1e-9)
 
 
+def test_relative_inputs_put_the_scaled_hand_to_target_error_first():
+    centre, half = workspace_box(P)
+    absolute = Features(P, PolicySettings(velocity_bound=10.0))
+    relative = Features(P, PolicySettings(velocity_bound=10.0, inputs="relative", error_gain=4.0))
+    rng = np.random.default_rng(2)
+    q = start_state(P, 5).q + rng.normal(0, 0.2, size=(5, 2))
+    qd, t = rng.normal(0, 2.0, size=(5, 2)), make_target_sets(P)["L"][:5]
+    xa, xr = absolute(q, qd, t), relative(q, qd, t)
+    np.testing.assert_array_equal(xr[:, 2:], xa[:, 2:])          # hand and velocities unchanged
+    hand = xa[:, 2:4] * half + centre
+    np.testing.assert_allclose(xr[:, 0:2], 4.0 * (t - hand) / half, atol=1e-12)
+    # The hand at the target: zero error inputs wherever the target is.
+    q_at = np.array([[0.3, 1.2], [0.9, 0.7]])
+    from arm_sim import hand_position
+    at = hand_position(P, q_at)
+    np.testing.assert_allclose(relative(q_at, np.zeros((2, 2)), at)[:, 0:2], 0.0, atol=1e-12)
+
+
+def test_input_settings_are_checked_and_kept_in_the_policy_file(tmp_path, demo_episodes):
+    with pytest.raises(ValueError, match="inputs"):
+        PolicySettings(inputs="polar")
+    with pytest.raises(ValueError, match="error_gain"):
+        PolicySettings(inputs="relative", error_gain=float("nan"))
+    with pytest.raises(ValueError, match="velocity_bound"):
+        PolicySettings(velocity_bound="10")
+    st = PolicySettings(inputs="relative", error_gain=6.0)
+    pol = train_policy(P, demo_episodes, iterations=3000, rng=np.random.default_rng(0), settings=st,
+                       xcsf_params=XCSFParams(max_population=60))
+    back = XCSFPolicy.load(pol.save(tmp_path / "rel.npz"))
+    assert back.settings == st and back.settings.relative
+    s = start_state(P, 1)
+    t = make_target_sets(P)["L"][0]
+    np.testing.assert_array_equal(back.command(s.q[0], s.qd[0], t), pol.command(s.q[0], s.qd[0], t))
+    # A file written before the setting existed (no "inputs" key) reads as the paper's absolute inputs.
+    old = PolicySettings.from_dict({"velocity_bound": 100.0, "workspace_margin": 0.0})
+    assert old.inputs == "absolute" and not old.relative
+
+
+def test_sampled_rollouts_of_a_relative_policy_match_its_own_rollouts(demo_episodes):
+    """CEPS batches of a relative-input policy are matched row by row (its target inputs move)."""
+    pol = train_policy(P, demo_episodes, iterations=4000, rng=np.random.default_rng(0),
+                       settings=PolicySettings(inputs="relative"), xcsf_params=XCSFParams(max_population=60))
+    targets = make_target_sets(P)["L"][:4]
+    base = rollout(P, pol, targets)
+    theta = pol.get_param_vector().copy()
+    same = rollout(P, pol.with_samples(np.stack([theta, theta + 0.05]), np.zeros(4, dtype=np.int64)), targets)
+    np.testing.assert_allclose(same.J, base.J, rtol=1e-12, atol=1e-15)
+    other = rollout(P, pol.with_samples(np.stack([theta, theta + 0.05]), np.ones(4, dtype=np.int64)), targets)
+    assert not np.allclose(other.J, base.J)
+
+
 def test_samples_pair_each_state_with_its_command_or_label(demo_episodes):
     X, Y = samples_from_episodes(P, PolicySettings(), demo_episodes)
     assert X.shape == (sum(e.steps for e in demo_episodes), 6) and Y.shape == X.shape

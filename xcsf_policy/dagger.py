@@ -118,13 +118,14 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
                relabel_out: Optional[str] = None, targets: Optional[np.ndarray] = None,
                iterations_per_round: Optional[int] = None, max_states: int = 400,
                settings: Optional[PolicySettings] = None, show: bool = True,
-               on_round: Optional[Callable[[dict, XCSFPolicy], None]] = None) -> DaggerOutcome:
+               on_round: Optional[Callable[[dict, XCSFPolicy], None]] = None,
+               xcsf_params=None) -> DaggerOutcome:
     """Plain cloning, then `rounds` DAgger rounds on the demos' targets (or `targets`)."""
     rng = np.random.default_rng(seed)
     targets = np.array([e.target for e in demos]) if targets is None else np.asarray(targets)
     t0 = time.perf_counter()
     policy = train_policy(p, demos, profile=profile, iterations=iterations, rng=rng, settings=settings,
-                          provenance={"seed": seed, "dagger_rounds": rounds})
+                          xcsf_params=xcsf_params, provenance={"seed": seed, "dagger_rounds": rounds})
     train_time = time.perf_counter() - t0
     per_round = iterations_per_round or max(20_000, (iterations or 200_000) // 2)
     aggregate = list(demos)

@@ -1,9 +1,13 @@
 """The XCSF reaching policy: input features, default action, parameter vector, policy files, training.
 
 Notation: a state (arm_sim.PlantState, batch B) and a target (B, 2) give the input
-    x = ((x*, y*) - c) / h, ((x, y) - c) / h, qd / v_bound          (B, 6)
-with c, h the centre and half-size of the reachable workspace's bounding box (targets and hand) and
-v_bound the joint-velocity bound (rad/s).  The output is the XCSF prediction clipped to [0, 1]^6; where
+    x = ((x*, y*) - c) / h, ((x, y) - c) / h, qd / v_bound          (B, 6)   inputs "absolute"
+    x = g ((x*, y*) - (x, y)) / h, ((x, y) - c) / h, qd / v_bound   (B, 6)   inputs "relative"
+with c, h the centre and half-size of the reachable workspace's bounding box (targets and hand),
+v_bound the joint-velocity bound (rad/s) and g the error gain.  "absolute" is the paper's input; in
+"relative" (ours, issue 7) a classifier's region is placed in hand-to-target error coordinates, so
+one classifier near zero error serves the final approach to every target it is near, and the
+policy generalises over the workspace (measured in the README).  The output is the XCSF prediction clipped to [0, 1]^6; where
 no classifier matches, the default action is zero (no excitation).
 
 Policy files (.npz, read with allow_pickle=False): `format` = "adaptive_reach.xcsf_policy",
@@ -31,6 +35,7 @@ from .xcsf import XCSF, XCSFParams
 
 POLICY_FORMAT = "adaptive_reach.xcsf_policy"
 POLICY_FORMAT_VERSION = 1
+INPUT_MODES = ("absolute", "relative")
 
 
 class PolicyFileError(ValueError):
@@ -50,13 +55,26 @@ class PolicySettings:
                                    1e-3, 1e4)
     workspace_margin: float = _field(0.0, "extra margin around the workspace box before normalising", "m",
                                      0.0, 1.0)
+    inputs: str = _field("absolute", "first two inputs: the target (absolute, the paper's) or the "
+                         "hand-to-target error times error_gain (relative)")
+    error_gain: float = _field(6.0, "gain on the normalised hand-to-target error (inputs relative)", "",
+                               1e-3, 1e3)
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.type in ("str", str):
+                if v not in INPUT_MODES:
+                    raise ValueError(f"PolicySettings.{f.name}={v!r}: expected one of {INPUT_MODES}")
+                continue
             lo, hi = f.metadata["low"], f.metadata["high"]
-            if not np.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            if (not isinstance(v, (int, float, np.floating, np.integer)) or isinstance(v, bool)
+                    or not np.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi)):
                 raise ValueError(f"PolicySettings.{f.name}={v!r} outside [{lo}, {hi}]")
+
+    @property
+    def relative(self) -> bool:
+        return self.inputs == "relative"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -99,6 +117,10 @@ class Features:
         for j, v in enumerate((target[..., 0], target[..., 1]) + hand_xy(self.params, q)):
             np.subtract(v, c[j % 2], out=x[:, j])
             x[:, j] /= h[j % 2]
+        if self.settings.relative:
+            for j in (0, 1):
+                x[:, j] -= x[:, j + 2]
+                x[:, j] *= self.settings.error_gain
         np.divide(qd[..., 0], self.settings.velocity_bound, out=x[:, 4])
         np.divide(qd[..., 1], self.settings.velocity_bound, out=x[:, 5])
         return x
@@ -146,10 +168,12 @@ class XCSFPolicy:
         model = self.model
         thetas = np.array(thetas, dtype=np.float64)
         sample_of_episode = np.asarray(sample_of_episode, dtype=np.int64)
-        # An episode's target inputs x[:, :2] never change: each distinct target is a group whose
-        # classifiers are matched on the target's slice (XCSF.fixed_input_index), the same
-        # matches found faster. Episodes get their group on first sight (and again if their
-        # target changes, e.g. when the policy is reused for another rollout).
+        # An episode's target inputs x[:, :2] never change (absolute inputs): each distinct target is
+        # a group whose classifiers are matched on the target's slice (XCSF.fixed_input_index), the
+        # same matches found faster. Episodes get their group on first sight (and again if their
+        # target changes, e.g. when the policy is reused for another rollout). Relative inputs
+        # change at every step: those are matched row by row.
+        grouped = not self.settings.relative
         group_of_episode = np.full(sample_of_episode.shape[0], -1, dtype=np.int64)
         cache = {"values": np.empty((0, 2)), "index": None}
 
@@ -181,7 +205,7 @@ class XCSFPolicy:
             x = self.inputs(state, target)
             rows = np.asarray(rows, dtype=np.int64)
             fixed = None
-            if model.n_active:
+            if grouped and model.n_active:
                 g = groups(x, rows)
                 fixed = (cache["index"], g)
             return np.clip(model.predict_with_params(x, thetas, sample_of_episode[rows], fixed=fixed),
