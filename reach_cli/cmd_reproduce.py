@@ -39,7 +39,8 @@ import numpy as np
 #: over seeds 0-4 from the shipped and the retrained DAgger policy (issue 5), 0.1 closed 65-102 % of the
 #: A and B gaps (0.01: 57-67 % on B from the retrained policy; 0.03: one run of six at 22-29 %).
 #: workspace_*: the workspace policy's XCSF (population, iterations, error gain of its relative inputs;
-#: workspace_rounds: how many shipped DAgger rounds it uses, all when absent).
+#: workspace_rounds: how many shipped DAgger rounds it uses, all when absent; workspace_ceps_iterations:
+#: experiment 2's protected LCEPS from it, none when 0 or absent).
 PROFILES = {
     "quick": {"iterations": 200_000, "exp2_iterations": 50, "exp2_skip": ("lceps-share", "lceps-exclusive"),
               "exp3_gceps_iterations": 2, "samples": 100,
@@ -52,11 +53,12 @@ PROFILES = {
               "protected_sigma2_init": 0.1,
               "exp3_stride": 8,
               "workspace_population": 400, "workspace_iterations": 40_000, "workspace_error_gain": 6.0,
-              "workspace_rounds": 1},
+              "workspace_rounds": 1, "workspace_ceps_iterations": 2},
     "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
               "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.1,
-              "workspace_population": 2000, "workspace_iterations": 1_000_000, "workspace_error_gain": 6.0},
+              "workspace_population": 2000, "workspace_iterations": 1_000_000, "workspace_error_gain": 6.0,
+              "workspace_ceps_iterations": 1000},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
 EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-protected", "lceps", "protected"),
@@ -164,7 +166,8 @@ def run(args) -> int:
                                                                          workspace=pws)
 
     _stage(6, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['exp2_iterations']} iterations each)")
-    res["experiment2"], timing["tuning_exp2_s"] = _experiment2(p, pid, pi0, sets, nops, prof, args.seed, out)
+    res["experiment2"], timing["tuning_exp2_s"] = _experiment2(p, pid, pi0, sets, nops, prof, args.seed, out,
+                                                               workspace=pws)
 
     _stage(7, n, f"experiment 3: GCEPS vs LCEPS vs active LCEPS over T "
                  f"({prof['exp3_gceps_iterations']} GCEPS iterations and the same episodes for LCEPS)")
@@ -348,7 +351,7 @@ def _cem(prof, weighting: str = "binary"):
                        elite_fraction=prof["elite_fraction"], sigma2_noise=prof["sigma2_noise"])
 
 
-def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
+def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None):
     from arm_sim import rollout
     from ceps_tuner.tuning import evaluate_theta, tune
     from nops_planner.nops import NOPSPlanner
@@ -361,23 +364,34 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
     grid = workspace_grid(p, prof["grid"])
     map0 = rollout(p, pid, grid).J
     t_tune = 0.0
+    # (label, method, weighting, start policy, iterations): the DAgger policy's runs, then protected
+    # LCEPS from the workspace policy (workspace_ceps_iterations; 0 in the quick profile: it is 4-6x
+    # slower to tune than the DAgger policy, its measured runs are in the README)
+    runs = [(label, method, weighting, "dagger", prof["exp2_iterations"]) for label, method, weighting in EXP2_METHODS
+            if label not in prof.get("exp2_skip", ())]
+    if workspace is not None and prof.get("workspace_ceps_iterations", 0) > 0:
+        runs.append(("lceps-protected-from-workspace", "lceps", "protected", "workspace",
+                     prof["workspace_ceps_iterations"]))
+    starts = {"dagger": (pid, theta0, before_L)}
+    if workspace is not None:
+        starts["workspace"] = (workspace, workspace.get_param_vector().copy(),
+                               evaluate_theta(workspace, workspace.get_param_vector(), L))
     for tname in ("A", "B"):
         target = sets[tname][None, :]
         ref = NOPSPlanner(p).run(target[0])   # one closed-loop NOPS episode: the reference cost
         exp2["nops"][tname] = {"J": float(ref.J), "reached": bool(ref.reached), "duration": float(ref.duration)}
-        before = evaluate_theta(pid, theta0, target)
-        for label, method, weighting in EXP2_METHODS:
-            if label in prof.get("exp2_skip", ()):
-                continue
+        for label, method, weighting, start, iterations in runs:
+            pol0, theta_start, before_L = starts[start]
+            before = evaluate_theta(pol0, theta_start, target)
             t0 = time.perf_counter()
-            theta, sr = tune(pid, method, target, np.random.default_rng(seed),
-                             iterations=prof["exp2_iterations"], cem=_cem(prof, weighting), weighting=weighting,
+            theta, sr = tune(pol0, method, target, np.random.default_rng(seed),
+                             iterations=iterations, cem=_cem(prof, weighting), weighting=weighting,
                              reference_targets=L, goal_weight=prof["goal_weight"],
-                             progress=_iteration_printer(f"{label} on {tname}", prof["exp2_iterations"]))
+                             progress=_iteration_printer(f"{label} on {tname}", iterations))
             t_tune += time.perf_counter() - t0
-            after = evaluate_theta(pid, theta, target)
-            after_L = evaluate_theta(pid, theta, L)
-            exp2[f"{label}_{tname}"] = {
+            after = evaluate_theta(pol0, theta, target)
+            after_L = evaluate_theta(pol0, theta, L)
+            exp2[f"{label}_{tname}"] = {"start": start,
                 "target_J_before": before["J_mean"], "target_J_after": after["J_mean"],
                 "target_reached_after": after["success"], "nops_J": float(ref.J),
                 "gap_closed": _gap_closed(before["J_mean"], after["J_mean"], float(ref.J)),
@@ -385,11 +399,13 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out):
                 "L_J_change": (after_L["J_mean"] - before_L["J_mean"]) / abs(before_L["J_mean"]),
                 "L_success_before": before_L["success"], "L_success_after": after_L["success"],
                 "iterations": sr.iterations, "episodes": sr.total_episodes, "elapsed_s": sr.elapsed}
-            pol = pid.copy()
-            pol.set_param_vector(theta)
-            performance_map(p, grid, rollout(p, pol, grid).J - map0, out / f"map_{label}_{tname}_minus_dagger.png",
-                            f"{label.upper()} on {tname} minus the DAgger policy", learning=L, relative=True,
-                            label="J difference")
+            if start == "dagger":
+                pol = pid.copy()
+                pol.set_param_vector(theta)
+                performance_map(p, grid, rollout(p, pol, grid).J - map0,
+                                out / f"map_{label}_{tname}_minus_dagger.png",
+                                f"{label.upper()} on {tname} minus the DAgger policy", learning=L, relative=True,
+                                label="J difference")
             e = exp2[f"{label}_{tname}"]
             print(f"  {label} on {tname}: J {e['target_J_before']:+.5f} -> {e['target_J_after']:+.5f} "
                   f"(NOPS {ref.J:+.5f}); L {e['L_J_before']:+.5f} -> {e['L_J_after']:+.5f} "
@@ -539,7 +555,8 @@ def _report(r: dict) -> str:
                          f"{100 * rr['T']['success']:.0f} % | {tj} | {'yes' if rr['chosen'] else ''} |")
         lines += ["", "![workspace map](map_workspace.png) ![workspace minus pi0](map_workspace_minus_pi0.png)"]
     lines += ["", "## Experiment 2: adaptation to a new target (Table II)", "",
-              "From the DAgger policy. LCEPS is the paper's (binary mask: every classifier that matched the "
+              "From the DAgger policy (LCEPS-PROTECTED-FROM-WORKSPACE: from the workspace policy, whose L is "
+              "its own). LCEPS is the paper's (binary mask: every classifier that matched the "
               "target's episode); LCEPS-SHARE (ours) weights each classifier by its share of matches "
               "against the L episodes; LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
               "episode and none of the L episodes, so every L episode stays exactly as it was; LCEPS-PROTECTED "

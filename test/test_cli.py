@@ -103,8 +103,10 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     assert ws and [r["round"] for r in ws] == list(range(len(ws))) and sum(r["chosen"] for r in ws) == 1
     assert {"L", "W", "T"} <= set(ws[0]) and ws[0]["W"]["n"] == 80 and ws[0]["T"]["n"] == 94
     assert {"workspace_L", "workspace_T"} <= set(d["experiment1"])
-    assert {f"{m}_{t}" for m in ("lceps", "lceps-protected", "lceps-share", "lceps-exclusive", "gceps")
-            for t in "AB"} | {"nops"} == set(d["experiment2"])
+    assert {f"{m}_{t}" for m in ("lceps", "lceps-protected", "lceps-share", "lceps-exclusive", "gceps",
+                                 "lceps-protected-from-workspace") for t in "AB"} | {"nops"} == set(d["experiment2"])
+    assert d["experiment2"]["lceps-protected-from-workspace_B"]["start"] == "workspace"
+    assert d["experiment2"]["lceps-protected-from-workspace_B"]["iterations"] == d["settings"]["workspace_ceps_iterations"]
     runs = d["experiment3"]["runs"]
     assert {"gceps_from_dagger", "lceps_from_dagger", "lceps-active_from_dagger",
             "lceps-active-protected_from_dagger", "gceps_from_pi0", "lceps-active_from_pi0"} == set(runs)
