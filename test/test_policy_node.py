@@ -175,3 +175,37 @@ def test_finished_goals_are_dropped_after_the_result_timeout(system):
     t0 = time.monotonic()
     assert client.wait(lambda: not pol.reach.action._goal_handles, RESULT_TIMEOUT + 5.0)
     assert time.monotonic() - t0 >= 0.5 * RESULT_TIMEOUT
+
+
+def test_the_workspace_policy_reaches_a_T_target_over_ROS_as_in_process(ros_context, tmp_path):
+    """policies/pi_workspace.npz (relative inputs) in the node: a T target its in-process rollout
+    reaches is reached over ROS with the same J."""
+    from rclpy.parameter import Parameter
+    from reach_cli.ros_client import RosClient
+    from xcsf_policy.node import XCSFPolicyNode
+    from xcsf_policy.policy import XCSFPolicy
+    path = ROOT / "policies" / "pi_workspace.npz"
+    policy = XCSFPolicy.load(path)
+    assert policy.settings.relative
+    T = make_target_sets(policy.params)["T"]
+    res = rollout(policy.params, policy, T)
+    b = int(np.flatnonzero(res.reached)[len(np.flatnonzero(res.reached)) // 2])
+    sim = make_sim(tmp_path, mode="lockstep")
+    pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(path))])
+    spin = Spinner(sim, pol)
+    client = RosClient("test_workspace_client")
+    try:
+        assert client.wait_for_simulator(10.0)
+        time.sleep(0.5)
+        n = len(client.results)
+        client.publish_goal(T[b])
+        assert client.wait(lambda: len(client.results) > n, 20.0)
+        r = client.results[-1]
+        assert r.controller == "policy" and r.reached
+        assert r.cost == pytest.approx(float(res.J[b]), abs=1e-9)
+    finally:
+        client.close()
+        spin.stop()
+        sim.shutdown()
+        for node in (sim, pol):
+            node.destroy_node()
