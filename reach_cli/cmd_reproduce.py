@@ -91,18 +91,14 @@ class _Trainer:
 
     def __call__(self, episodes, label):
         from arm_sim.progress import Progress
-        from xcsf_policy.policy import train_policy
+        from xcsf_policy.policy import train_policy, xcsf_params_for
         bar = {}
 
         def progress(i, total):
             bar.setdefault("b", Progress(total, label)).update(i)
 
         t0 = time.perf_counter()
-        xp = None
-        if self.population is not None:
-            from dataclasses import replace
-            from xcsf_policy.policy import xcsf_params_for
-            xp = replace(xcsf_params_for("default"), max_population=self.population)
+        xp = None if self.population is None else xcsf_params_for("default", self.population)
         pol = train_policy(self.p, episodes, iterations=self.iterations, settings=self.settings,
                            xcsf_params=xp, rng=np.random.default_rng(self.seed), progress=progress)
         if "b" in bar:
@@ -217,37 +213,45 @@ def _gap_closed(j_before, j_after, j_ref):
     return float((j_before - j_after) / gap) if gap > 0 else float("nan")
 
 
-def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
+def _train_rounds(train, demos, dirs, sets, nops, learning, label, first=None):
+    """Round r: a policy trained on the demonstrations plus the relabelled states of dirs[:r] (round 0:
+    `first` when given, else trained on the demonstrations alone), evaluated on every set of `sets`
+    (name -> targets). The chosen round has the highest success over the `learning` sets, then the
+    lowest mean J over them. Returns (rounds, the chosen round's policy, training wall time)."""
     from arm_sim import bags
     from reach_cli.evaluation import evaluate_policy
-    dirs = sorted((root / "bags" / "dagger_L").glob("round_[0-9][0-9]"))
-    relabels, rounds = [], []
-    candidates = [(0, pi0)]
-
-    def row(r, pol, states, wall):
-        evL, evT = evaluate_policy(pol, L, record=False), evaluate_policy(pol, T, record=False)
-        out = {"round": r, "relabelled_states": states, "train_s": wall,
-               "L": _strip(evL), "T": _strip(evT),
-               "L_J_vs_nops": evL["J_mean"] / nops["L"]["J_mean"]}
-        if "T" in nops:
-            out["T_J_gap_to_nops"] = _gap_to_nops([e["J"] for e in evT["episodes"]], nops["T"])
-        print(f"  round {r}: L {100 * evL['success']:.0f} % J {evL['J_mean']:+.5f} | "
-              f"T {100 * evT['success']:.0f} % J {evT['J_mean']:+.5f}", flush=True)
-        return out
-
-    rounds.append(row(0, pi0, 0, 0.0))
-    wall_total = 0.0
-    for r, d in enumerate(dirs, start=1):
-        relabels += bags.read_episodes(d)
+    relabels, rounds, policies, wall_total = [], [], [], 0.0
+    n_learning = sum(len(sets[k]) for k in learning)
+    for r in range(len(dirs) + 1):
+        if r:
+            relabels += bags.read_episodes(dirs[r - 1])
         states = int(sum(len(e.labels) for e in relabels))
-        pol, wall = train(demos + relabels, f"DAgger round {r} ({states} relabelled states)")
+        if r == 0 and first is not None:
+            pol, wall = first, 0.0
+        else:
+            pol, wall = train(demos + relabels, f"{label} round {r} ({states} relabelled states)")
         wall_total += wall
-        rounds.append(row(r, pol, states, wall))
-        candidates.append((r, pol))
-    best = max(range(len(rounds)), key=lambda i: (rounds[i]["L"]["success"], -rounds[i]["L"]["J_mean"]))
-    for rr in rounds:
-        rr["chosen"] = rr["round"] == rounds[best]["round"]
-    return rounds, candidates[best][1], wall_total
+        ev = {k: evaluate_policy(pol, tg, record=False) for k, tg in sets.items()}
+        row = {"round": r, "relabelled_states": states, "train_s": wall, **{k: _strip(v) for k, v in ev.items()},
+               "L_J_vs_nops": ev["L"]["J_mean"] / nops["L"]["J_mean"],
+               "learning_success": sum(ev[k]["success"] * len(sets[k]) for k in learning) / n_learning,
+               "learning_J": sum(ev[k]["J_mean"] * len(sets[k]) for k in learning) / n_learning}
+        if "T" in nops and "T" in ev:
+            row["T_J_gap_to_nops"] = _gap_to_nops([e["J"] for e in ev["T"]["episodes"]], nops["T"])
+        rounds.append(row)
+        policies.append(pol)
+        print(f"  {label} round {r}: " + " | ".join(f"{k} {100 * ev[k]['success']:.0f} % J {ev[k]['J_mean']:+.5f}"
+                                                    for k in sets), flush=True)
+    best = max(range(len(rounds)), key=lambda i: (rounds[i]["learning_success"], -rounds[i]["learning_J"]))
+    for i, rr in enumerate(rounds):
+        rr["chosen"] = i == best
+    return rounds, policies[best], wall_total
+
+
+def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
+    """DAgger round by round from bags/dagger_L, round 0 = pi0; chosen on L."""
+    dirs = sorted((root / "bags" / "dagger_L").glob("round_[0-9][0-9]"))
+    return _train_rounds(train, demos, dirs, {"L": L, "T": T}, nops, ("L",), "DAgger", first=pi0)
 
 
 def _workspace_rounds(root, p, sets, nops, prof, seed):
@@ -258,43 +262,19 @@ def _workspace_rounds(root, p, sets, nops, prof, seed):
     workspace policy. T stays held out. Returns (rounds, policy, training wall time); ([], None, 0)
     when bags/demos_W is not there."""
     from arm_sim import bags
-    from reach_cli.evaluation import evaluate_policy
     from xcsf_policy.policy import PolicySettings
     w_dir = root / "bags" / "demos_W"
     if not w_dir.exists():
         print("  bags/demos_W is not there: no workspace policy in this run", flush=True)
         return [], None, 0.0
-    L, W, T = sets["L"], sets["W"], sets["T"]
     demos = (bags.read_episodes(root / "bags" / "demos_L", complete_only=True)
              + bags.read_episodes(w_dir, complete_only=True))
     train = _Trainer(p, prof["workspace_iterations"], seed,
                      settings=PolicySettings(inputs="relative", error_gain=prof["workspace_error_gain"]),
                      population=prof["workspace_population"])
     dirs = sorted((root / "bags" / "dagger_LW").glob("round_[0-9][0-9]"))[:prof.get("workspace_rounds")]
-    relabels, rounds, candidates, wall_total = [], [], [], 0.0
-    for r in range(len(dirs) + 1):
-        if r:
-            relabels += bags.read_episodes(dirs[r - 1])
-        states = int(sum(len(e.labels) for e in relabels))
-        pol, wall = train(demos + relabels, f"workspace policy, round {r} ({states} relabelled states)")
-        wall_total += wall
-        ev = {k: evaluate_policy(pol, sets[k], record=False) for k in ("L", "W", "T")}
-        row = {"round": r, "relabelled_states": states, "train_s": wall,
-               **{k: _strip(v) for k, v in ev.items()}, "L_J_vs_nops": ev["L"]["J_mean"] / nops["L"]["J_mean"]}
-        if "T" in nops:
-            row["T_J_gap_to_nops"] = _gap_to_nops([e["J"] for e in ev["T"]["episodes"]], nops["T"])
-        nl, nw = len(L), len(W)
-        row["learning_success"] = (ev["L"]["success"] * nl + ev["W"]["success"] * nw) / (nl + nw)
-        row["learning_J"] = (ev["L"]["J_mean"] * nl + ev["W"]["J_mean"] * nw) / (nl + nw)
-        rounds.append(row)
-        candidates.append(pol)
-        print(f"  workspace round {r}: L {100 * ev['L']['success']:.0f} % J {ev['L']['J_mean']:+.5f} | "
-              f"W {100 * ev['W']['success']:.0f} % | T (held out) {100 * ev['T']['success']:.0f} % "
-              f"J {ev['T']['J_mean']:+.5f}", flush=True)
-    best = max(range(len(rounds)), key=lambda i: (rounds[i]["learning_success"], -rounds[i]["learning_J"]))
-    for i, rr in enumerate(rounds):
-        rr["chosen"] = i == best
-    return rounds, candidates[best], wall_total
+    return _train_rounds(train, demos, dirs, {k: sets[k] for k in ("L", "W", "T")}, nops, ("L", "W"),
+                         "workspace policy")
 
 
 def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None):
@@ -372,17 +352,18 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None):
     if workspace is not None and prof.get("workspace_ceps_iterations", 0) > 0:
         runs.append(("lceps-protected-from-workspace", "lceps", "protected", "workspace",
                      prof["workspace_ceps_iterations"]))
-    starts = {"dagger": (pid, theta0, before_L)}
-    if workspace is not None:
-        starts["workspace"] = (workspace, workspace.get_param_vector().copy(),
-                               evaluate_theta(workspace, workspace.get_param_vector(), L))
+    starts = {"dagger": (pid, theta0, before_L)}      # start -> (policy, theta, its J on L)
+    if any(run[3] == "workspace" for run in runs):
+        theta_w = workspace.get_param_vector().copy()
+        starts["workspace"] = (workspace, theta_w, evaluate_theta(workspace, theta_w, L))
     for tname in ("A", "B"):
         target = sets[tname][None, :]
         ref = NOPSPlanner(p).run(target[0])   # one closed-loop NOPS episode: the reference cost
         exp2["nops"][tname] = {"J": float(ref.J), "reached": bool(ref.reached), "duration": float(ref.duration)}
+        befores = {start: evaluate_theta(pol0, th, target) for start, (pol0, th, _) in starts.items()}
         for label, method, weighting, start, iterations in runs:
-            pol0, theta_start, before_L = starts[start]
-            before = evaluate_theta(pol0, theta_start, target)
+            pol0, theta_start, start_L = starts[start]
+            before = befores[start]
             t0 = time.perf_counter()
             theta, sr = tune(pol0, method, target, np.random.default_rng(seed),
                              iterations=iterations, cem=_cem(prof, weighting), weighting=weighting,
@@ -395,9 +376,9 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None):
                 "target_J_before": before["J_mean"], "target_J_after": after["J_mean"],
                 "target_reached_after": after["success"], "nops_J": float(ref.J),
                 "gap_closed": _gap_closed(before["J_mean"], after["J_mean"], float(ref.J)),
-                "L_J_before": before_L["J_mean"], "L_J_after": after_L["J_mean"],
-                "L_J_change": (after_L["J_mean"] - before_L["J_mean"]) / abs(before_L["J_mean"]),
-                "L_success_before": before_L["success"], "L_success_after": after_L["success"],
+                "L_J_before": start_L["J_mean"], "L_J_after": after_L["J_mean"],
+                "L_J_change": (after_L["J_mean"] - start_L["J_mean"]) / abs(start_L["J_mean"]),
+                "L_success_before": start_L["success"], "L_success_after": after_L["success"],
                 "iterations": sr.iterations, "episodes": sr.total_episodes, "elapsed_s": sr.elapsed}
             if start == "dagger":
                 pol = pid.copy()

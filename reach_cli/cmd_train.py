@@ -32,8 +32,6 @@ def run(args) -> int:
 
     from arm_sim import ArmParams, bags
     from arm_sim.progress import Progress
-    from dataclasses import replace
-
     from xcsf_policy.policy import PolicySettings, train_policy, xcsf_params_for
 
     episodes = []
@@ -45,9 +43,7 @@ def run(args) -> int:
     p = episodes[0].params() or ArmParams()
     settings = PolicySettings(inputs=args.inputs, **({} if args.error_gain is None
                                                       else {"error_gain": args.error_gain}))
-    xp = xcsf_params_for(args.profile)
-    if args.population is not None:
-        xp = replace(xp, max_population=args.population)
+    xp = xcsf_params_for(args.profile, max_population=args.population)
     rng = np.random.default_rng(args.seed)
     if args.dagger > 0:
         from arm_sim.parallel import default_jobs

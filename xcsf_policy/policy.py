@@ -42,9 +42,9 @@ class PolicyFileError(ValueError):
     """A policy file that cannot be used: missing, corrupt, foreign or from a newer version."""
 
 
-def _field(default, description, unit="", low=None, high=None):
+def _field(default, description, unit="", low=None, high=None, choices=None):
     return field(default=default, metadata={"description": description, "unit": unit, "low": low,
-                                            "high": high})
+                                            "high": high, "choices": choices})
 
 
 @dataclass(frozen=True)
@@ -56,16 +56,17 @@ class PolicySettings:
     workspace_margin: float = _field(0.0, "extra margin around the workspace box before normalising", "m",
                                      0.0, 1.0)
     inputs: str = _field("absolute", "first two inputs: the target (absolute, the paper's) or the "
-                         "hand-to-target error times error_gain (relative)")
+                         "hand-to-target error times error_gain (relative)", choices=INPUT_MODES)
     error_gain: float = _field(6.0, "gain on the normalised hand-to-target error (inputs relative)", "",
                                1e-3, 1e3)
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.type in ("str", str):
-                if v not in INPUT_MODES:
-                    raise ValueError(f"PolicySettings.{f.name}={v!r}: expected one of {INPUT_MODES}")
+            choices = f.metadata["choices"]
+            if choices is not None:
+                if v not in choices:
+                    raise ValueError(f"PolicySettings.{f.name}={v!r}: expected one of {choices}")
                 continue
             lo, hi = f.metadata["low"], f.metadata["high"]
             if (not isinstance(v, (int, float, np.floating, np.integer)) or isinstance(v, bool)
@@ -366,12 +367,15 @@ PROFILES = {
 }
 
 
-def xcsf_params_for(profile: str) -> XCSFParams:
+def xcsf_params_for(profile: str, max_population: Optional[int] = None) -> XCSFParams:
+    """The profile's XCSF settings, with its largest population replaced if max_population is given."""
     if profile == "paper":
-        return XCSFParams.paper()
-    if profile == "default":
-        return XCSFParams.default()
-    raise ValueError(f"unknown training profile {profile!r} (default, paper)")
+        xp = XCSFParams.paper()
+    elif profile == "default":
+        xp = XCSFParams.default()
+    else:
+        raise ValueError(f"unknown training profile {profile!r} (default, paper)")
+    return xp if max_population is None else dataclasses.replace(xp, max_population=int(max_population))
 
 
 def train_policy(params: ArmParams, episodes, profile: str = "default", iterations: Optional[int] = None,
