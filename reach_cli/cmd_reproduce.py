@@ -24,6 +24,7 @@ numbers; the wall times are measured and reported beside them.
 from __future__ import annotations
 
 import math
+import tempfile
 import time
 from pathlib import Path
 
@@ -72,6 +73,9 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sigma2-init", type=float, default=None,
                    help="CEPS initial variance (default: the profile's 0.001; the paper's 0.1 is too wide)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes for the XCSF trainings (default: the CPUs; 1: in this process). "
+                        "The numbers do not depend on it")
 
 
 def _stage(i, n, text):
@@ -89,7 +93,7 @@ class _Trainer:
         self.p, self.iterations, self.seed = p, iterations, seed
         self.settings, self.population = settings, population
 
-    def __call__(self, episodes, label):
+    def __call__(self, episodes, label, show: bool = True):
         from arm_sim.progress import Progress
         from xcsf_policy.policy import train_policy, xcsf_params_for
         bar = {}
@@ -100,10 +104,82 @@ class _Trainer:
         t0 = time.perf_counter()
         xp = None if self.population is None else xcsf_params_for("default", self.population)
         pol = train_policy(self.p, episodes, iterations=self.iterations, settings=self.settings,
-                           xcsf_params=xp, rng=np.random.default_rng(self.seed), progress=progress)
+                           xcsf_params=xp, rng=np.random.default_rng(self.seed),
+                           progress=progress if show else None)
         if "b" in bar:
             bar["b"].close()
         return pol, time.perf_counter() - t0
+
+
+def _read_training_set(demo_dirs, relabel_dirs) -> list:
+    """The demonstrations (complete episodes) of demo_dirs, then the relabelled states of relabel_dirs,
+    in that order (the order the samples are learned in)."""
+    from arm_sim import bags
+    episodes = []
+    for d in demo_dirs:
+        episodes += bags.read_episodes(d, complete_only=True)
+    for d in relabel_dirs:
+        episodes += bags.read_episodes(d)
+    return episodes
+
+
+def _train_job(job: dict) -> float:
+    """A worker's training: reads its bags, trains as _Trainer does (same seed, so the same policy as
+    in-process), saves the policy to job["out"] (the parent loads the file: no policy crosses the pipe);
+    returns the training's wall time."""
+    from arm_sim import ArmParams
+    from xcsf_policy.policy import PolicySettings
+    settings = None if job["settings"] is None else PolicySettings(**job["settings"])
+    train = _Trainer(ArmParams.from_dict(job["params"]), job["iterations"], job["seed"], settings=settings,
+                     population=job["population"])
+    pol, wall = train(_read_training_set(job["demo_dirs"], job["relabel_dirs"]), job["key"], show=False)
+    pol.save(job["out"])
+    return wall
+
+
+class _Trainings:
+    """The run's XCSF trainings (pi_theta0, the DAgger rounds, the workspace rounds), all independent:
+    with jobs > 1 they are all submitted at once to a process pool and each stage takes its policies as
+    they finish, so the later stages' trainings run while the earlier stages evaluate theirs. Each
+    training is seeded on its own, so the policies are the ones in-process training gives (jobs = 1:
+    trained in this process when asked for, with a progress bar)."""
+
+    def __init__(self, p, jobs: int, folder: Path):
+        from arm_sim.parallel import make_executor
+        self.p, self.folder, self.jobs = p, folder, jobs
+        self.executor = make_executor(jobs) if jobs > 1 else None
+        self.pending: dict = {}
+
+    def submit(self, key: str, demo_dirs, relabel_dirs, iterations: int, seed: int, settings=None,
+               population=None) -> None:
+        from dataclasses import asdict
+        job = {"key": key, "params": self.p.to_dict(), "demo_dirs": [str(d) for d in demo_dirs],
+               "relabel_dirs": [str(d) for d in relabel_dirs], "iterations": int(iterations), "seed": int(seed),
+               "settings": None if settings is None else asdict(settings), "population": population,
+               "out": str(self.folder / f"{key.replace(' ', '_')}.npz")}
+        self.pending[key] = (job, None if self.executor is None else self.executor.submit(_train_job, job))
+
+    def get(self, key: str):
+        """(policy, training wall time) of a submitted training, waiting for it if need be."""
+        from xcsf_policy.policy import PolicySettings, XCSFPolicy
+        job, fut = self.pending.pop(key)
+        if fut is None:
+            settings = None if job["settings"] is None else PolicySettings(**job["settings"])
+            train = _Trainer(self.p, job["iterations"], job["seed"], settings=settings,
+                             population=job["population"])
+            return train(_read_training_set(job["demo_dirs"], job["relabel_dirs"]), key)
+        t0 = time.perf_counter()
+        wall = fut.result()
+        waited = time.perf_counter() - t0
+        print(f"  trained {key} ({wall:.0f} s in a worker" + (f", waited {waited:.0f} s)" if waited >= 1 else ")"),
+              flush=True)
+        return XCSFPolicy.load(job["out"]), wall
+
+    def close(self) -> None:
+        if self.executor is not None:
+            for _, fut in self.pending.values():
+                fut.cancel()
+            self.executor.shutdown(wait=True)
 
 
 def run(args) -> int:
@@ -144,18 +220,40 @@ def run(args) -> int:
     if "T" in nops:
         timing["nops_per_trajectory_T_s"] = nops["T"]["time_per_trajectory_s"]
 
-    _stage(2, n, f"XCSF plain cloning (pi_theta0), {prof['iterations']} iterations")
-    train = _Trainer(p, prof["iterations"], args.seed)
-    pi0, timing["train_plain_s"] = train(demos, "XCSF plain cloning")
+    from arm_sim.parallel import default_jobs
+    jobs = args.jobs if args.jobs is not None else default_jobs()
+    with tempfile.TemporaryDirectory(prefix="reproduce_policies_") as tmp:
+        trainings = _Trainings(p, jobs, Path(tmp))
+        try:
+            dagger_dirs = sorted((root / "bags" / "dagger_L").glob("round_[0-9][0-9]"))
+            ws = _submit_trainings(trainings, root, prof, args.seed, dagger_dirs)
+            if jobs > 1:
+                print(f"  {len(trainings.pending)} XCSF trainings submitted to {jobs} worker processes", flush=True)
+            t_train = time.perf_counter()
 
-    _stage(3, n, "DAgger round by round from the shipped relabelled states (bags/dagger_L)")
-    rounds, pid, timing["train_dagger_s"] = _dagger_rounds(root, p, demos, pi0, L, T, nops, train)
-    res["dagger_rounds"] = rounds
+            _stage(2, n, f"XCSF plain cloning (pi_theta0), {prof['iterations']} iterations")
+            pi0, timing["train_plain_s"] = trainings.get("pi_theta0")
 
-    _stage(4, n, f"the workspace policy (ours): relative inputs, population {prof['workspace_population']}, "
-                 "the L and W demonstrations (bags/demos_W) and DAgger labels over L and W (bags/dagger_LW)")
-    res["workspace_rounds"], pws, timing["train_workspace_s"] = _workspace_rounds(root, p, sets, nops, prof,
-                                                                                  args.seed)
+            _stage(3, n, "DAgger round by round from the shipped relabelled states (bags/dagger_L)")
+            rounds, pid, timing["train_dagger_s"] = _train_rounds(
+                lambda r: trainings.get(f"DAgger round {r}"), dagger_dirs, {"L": L, "T": T}, nops, ("L",),
+                "DAgger", first=(pi0, 0.0))
+            res["dagger_rounds"] = rounds
+
+            _stage(4, n, f"the workspace policy (ours): relative inputs, population "
+                         f"{prof['workspace_population']}, the L and W demonstrations (bags/demos_W) and "
+                         "DAgger labels over L and W (bags/dagger_LW)")
+            if ws is None:
+                print("  bags/demos_W is not there: no workspace policy in this run", flush=True)
+                res["workspace_rounds"], pws, timing["train_workspace_s"] = [], None, 0.0
+            else:
+                res["workspace_rounds"], pws, timing["train_workspace_s"] = _train_rounds(
+                    lambda r: trainings.get(f"workspace policy round {r}"), ws, {k: sets[k] for k in ("L", "W", "T")},
+                    nops, ("L", "W"), "workspace policy")
+            timing["train_stages_wall_s"] = time.perf_counter() - t_train
+            timing["train_jobs"] = jobs
+        finally:
+            trainings.close()
 
     _stage(5, n, "experiment 1: NOPS and the policies on L and T, maps, paths and speeds")
     res["experiment1"], timing["policy_per_trajectory_s"] = _experiment1(p, pi0, pid, L, T, nops, prof, out,
@@ -213,23 +311,20 @@ def _gap_closed(j_before, j_after, j_ref):
     return float((j_before - j_after) / gap) if gap > 0 else float("nan")
 
 
-def _train_rounds(train, demos, dirs, sets, nops, learning, label, first=None):
-    """Round r: a policy trained on the demonstrations plus the relabelled states of dirs[:r] (round 0:
-    `first` when given, else trained on the demonstrations alone), evaluated on every set of `sets`
-    (name -> targets). The chosen round has the highest success over the `learning` sets, then the
-    lowest mean J over them. Returns (rounds, the chosen round's policy, training wall time)."""
+def _train_rounds(policy_for_round, dirs, sets, nops, learning, label, first=None):
+    """Round r: policy_for_round(r) -> (policy, training wall time), a policy trained on the
+    demonstrations plus the relabelled states of dirs[:r] (round 0: `first`, a (policy, wall) pair, when
+    given), evaluated on every set of `sets` (name -> targets). The chosen round has the highest success
+    over the `learning` sets, then the lowest mean J over them. Returns (rounds, the chosen round's
+    policy, training wall time)."""
     from arm_sim import bags
     from reach_cli.evaluation import evaluate_policy
-    relabels, rounds, policies, wall_total = [], [], [], 0.0
+    states, rounds, policies, wall_total = 0, [], [], 0.0
     n_learning = sum(len(sets[k]) for k in learning)
     for r in range(len(dirs) + 1):
         if r:
-            relabels += bags.read_episodes(dirs[r - 1])
-        states = int(sum(len(e.labels) for e in relabels))
-        if r == 0 and first is not None:
-            pol, wall = first, 0.0
-        else:
-            pol, wall = train(demos + relabels, f"{label} round {r} ({states} relabelled states)")
+            states += int(sum(len(e.labels) for e in bags.read_episodes(dirs[r - 1])))
+        pol, wall = first if (r == 0 and first is not None) else policy_for_round(r)
         wall_total += wall
         ev = {k: evaluate_policy(pol, tg, record=False) for k, tg in sets.items()}
         row = {"round": r, "relabelled_states": states, "train_s": wall, **{k: _strip(v) for k, v in ev.items()},
@@ -248,33 +343,28 @@ def _train_rounds(train, demos, dirs, sets, nops, learning, label, first=None):
     return rounds, policies[best], wall_total
 
 
-def _dagger_rounds(root, p, demos, pi0, L, T, nops, train):
-    """DAgger round by round from bags/dagger_L, round 0 = pi0; chosen on L."""
-    dirs = sorted((root / "bags" / "dagger_L").glob("round_[0-9][0-9]"))
-    return _train_rounds(train, demos, dirs, {"L": L, "T": T}, nops, ("L",), "DAgger", first=pi0)
-
-
-def _workspace_rounds(root, p, sets, nops, prof, seed):
-    """Ours (issue 7): the workspace policy. XCSF with relative inputs (hand-to-target error) and a
-    larger population, trained on the NOPS demonstrations of L and W (bags/demos_W, targets between
-    T's) plus the shipped DAgger labels over L and W (bags/dagger_LW/round_NN), round r retrained from
-    scratch on rounds 1..r; the best round on the learning targets L and W (success, then J) is the
-    workspace policy. T stays held out. Returns (rounds, policy, training wall time); ([], None, 0)
-    when bags/demos_W is not there."""
-    from arm_sim import bags
+def _submit_trainings(trainings, root, prof, seed, dagger_dirs):
+    """Submit every training of the run, in the order the stages need them: pi_theta0 (plain cloning of
+    the L demonstrations), the DAgger rounds 1..k (round r: the L demonstrations plus
+    bags/dagger_L/round_01..r), and the workspace policy's rounds 0..k (ours, issue 7: relative inputs
+    (the hand-to-target error) and a larger population, trained on the NOPS demonstrations of L and W
+    (bags/demos_W, targets between T's) plus the shipped DAgger labels over L and W
+    (bags/dagger_LW/round_01..r), T held out). Returns the workspace rounds' label folders, None when
+    bags/demos_W is not there."""
     from xcsf_policy.policy import PolicySettings
+    demos_L = [root / "bags" / "demos_L"]
+    trainings.submit("pi_theta0", demos_L, [], prof["iterations"], seed)
+    for r in range(1, len(dagger_dirs) + 1):
+        trainings.submit(f"DAgger round {r}", demos_L, dagger_dirs[:r], prof["iterations"], seed)
     w_dir = root / "bags" / "demos_W"
     if not w_dir.exists():
-        print("  bags/demos_W is not there: no workspace policy in this run", flush=True)
-        return [], None, 0.0
-    demos = (bags.read_episodes(root / "bags" / "demos_L", complete_only=True)
-             + bags.read_episodes(w_dir, complete_only=True))
-    train = _Trainer(p, prof["workspace_iterations"], seed,
-                     settings=PolicySettings(inputs="relative", error_gain=prof["workspace_error_gain"]),
-                     population=prof["workspace_population"])
+        return None
     dirs = sorted((root / "bags" / "dagger_LW").glob("round_[0-9][0-9]"))[:prof.get("workspace_rounds")]
-    return _train_rounds(train, demos, dirs, {k: sets[k] for k in ("L", "W", "T")}, nops, ("L", "W"),
-                         "workspace policy")
+    settings = PolicySettings(inputs="relative", error_gain=prof["workspace_error_gain"])
+    for r in range(len(dirs) + 1):
+        trainings.submit(f"workspace policy round {r}", demos_L + [w_dir], dirs[:r], prof["workspace_iterations"],
+                         seed, settings=settings, population=prof["workspace_population"])
+    return dirs
 
 
 def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None):

@@ -81,7 +81,7 @@ class RosClient:
     def close(self):
         self._stop.set()
         self._thread.join(timeout=5)
-        self.executor.shutdown()
+        self.executor.shutdown(timeout_sec=5.0)
         self.node.destroy_node()
 
     @staticmethod

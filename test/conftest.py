@@ -108,7 +108,7 @@ class Spinner:
     def stop(self):
         self._stop.set()
         self._thread.join(timeout=5)
-        self.executor.shutdown()
+        self.executor.shutdown(timeout_sec=5.0)    # bounded: a stuck callback cannot hang the teardown
 
 
 def wait_for(predicate, timeout=10.0, period=0.005):

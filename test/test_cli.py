@@ -131,3 +131,31 @@ def test_an_iteration_without_costs_reads_as_skipped():
     assert cost_text(float("nan"), float("nan")) == "no classifier matched: target skipped"
     assert cost_text(-0.001, 0.002) == "best -0.00100 mean +0.00200"
     assert cost_text(-0.001, float("nan")) == "best -0.00100"
+
+
+def test_reproduce_trainings_in_worker_processes_equal_in_process_training(tmp_path):
+    """reproduce --jobs N: a training run in a worker process (its policy handed back as a file) is the
+    policy in-process training gives, relative inputs and a set population included."""
+    import numpy as np
+    from arm_sim import ArmParams, make_target_sets
+    from reach_cli.cmd_reproduce import _Trainings
+    from xcsf_policy.policy import PolicySettings
+    p = ArmParams()
+    L = make_target_sets(p)["L"]
+    demos = [ROOT / "bags" / "demos_L"]
+    relabels = sorted((ROOT / "bags" / "dagger_L").glob("round_[0-9][0-9]"))[:1]
+    policies = {}
+    for jobs in (1, 2):
+        trainings = _Trainings(p, jobs, tmp_path / f"jobs{jobs}")
+        try:
+            trainings.submit("plain", demos, [], 3000, 7)
+            trainings.submit("relative", demos, relabels, 3000, 7, settings=PolicySettings(inputs="relative"),
+                             population=300)
+            policies[jobs] = {k: trainings.get(k)[0] for k in ("plain", "relative")}
+        finally:
+            trainings.close()
+    for k in ("plain", "relative"):
+        a, b = policies[1][k].to_arrays(), policies[2][k].to_arrays()
+        assert a.keys() == b.keys() and all(np.array_equal(a[n], b[n]) for n in a)
+    assert policies[2]["relative"].settings.relative and policies[2]["relative"].n_classifiers <= 300
+    assert not policies[2]["plain"].settings.relative
