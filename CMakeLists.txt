@@ -74,6 +74,7 @@ install(PROGRAMS
   scripts/nops_planner
   scripts/xcsf_policy
   scripts/ceps_tuner
+  scripts/compose
   DESTINATION lib/${PROJECT_NAME})
 
 install(DIRECTORY launch config DESTINATION share/${PROJECT_NAME})

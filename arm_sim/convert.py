@@ -214,23 +214,32 @@ def run_node(node_factory, args: Optional[list] = None, executor: Optional[str] 
     `executor_kind` (measured per node: the simulator and the controllers run on "events", the
     tuner on "single": its Adapt action awaits futures, see ceps_tuner.node), else events.
     """
+    run_nodes([node_factory], args=args, executor=executor)
+
+
+def run_nodes(node_factories, args: Optional[list] = None, executor: Optional[str] = None) -> None:
+    """run_node for several nodes in one process on one executor (arm_sim.compose): the nodes' common
+    `executor_kind`, "single" when they disagree. Each node is shut down and destroyed at the end."""
     kind = executor or os.environ.get(EXECUTOR_ENV, "").strip() or None
     if kind is not None and kind not in EXECUTORS:
         raise ValueError(f"{EXECUTOR_ENV}={kind!r}: unknown executor (one of {', '.join(EXECUTORS)})")
     prefer_synchronous_publication()
     rclpy.init(args=args)
-    node = None
+    nodes = []
     try:
-        node = node_factory()
-        ex = make_executor(kind or getattr(node, "executor_kind", "events"))
-        ex.add_node(node)
+        for factory in node_factories:
+            nodes.append(factory())
+        kinds = {getattr(n, "executor_kind", "events") for n in nodes}
+        ex = make_executor(kind or (kinds.pop() if len(kinds) == 1 else "single"))
+        for node in nodes:
+            ex.add_node(node)
         freeze_startup_objects()
         while rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
+        for node in nodes:
             if hasattr(node, "shutdown"):
                 node.shutdown()
             node.destroy_node()

@@ -26,11 +26,12 @@ Goals (issue 8): 100 Hz with p99 jitter <= 1 ms and no missed deadline over a mi
 500 Hz runs set plant.substeps 1 (dt_control 2 ms = the period), so simulated time keeps wall time.
 --priority fifo|nice raises the nodes' scheduling (root) to show what the code does on a loaded machine.
 --unobserved adds lockstep runs whose probe takes the results only (every state and command then goes
-to one reader, not two); --async-baseline one with rmw_fastrtps' asynchronous publication (its default;
+to one reader, not two); --composed the same lockstep runs with the simulator and the policy node in one
+process (arm_sim.compose: DDS hands their messages over inside the process); --async-baseline one with rmw_fastrtps' asynchronous publication (its default;
 arm_sim.convert.run_node makes the nodes synchronous).
 Run: python benchmarks/bench_ros_loop.py [--quick] [--duration S] [--duration-500 S] [--lockstep S]
      [--executors events,single,events:single] [--priority normal|nice|fifo] [--no-record]
-     [--only rt100,rt500,lockstep,nops] [--no-nops] [--unobserved] [--async-baseline]
+     [--only rt100,rt500,lockstep,nops] [--no-nops] [--unobserved] [--composed] [--async-baseline]
 """
 
 from __future__ import annotations
@@ -389,9 +390,11 @@ def turnaround(probe, states, keep) -> dict:
 def run_loop(name: str, mode: str, controller: str, executor: str, seconds: float, rate: float = 100.0,
              substeps: int = 5, record: bool = True, episodes: int = 0, log_root: Path = None,
              targets: np.ndarray = None, priority: str = "normal", observe: bool = True,
-             extra_env: dict = None) -> Outcome:
+             extra_env: dict = None, composed: bool = False) -> Outcome:
     """Start the simulator and a controller node, drive episodes for `seconds` (or `episodes`), stop.
-    observe=False: the probe takes only the results (analyse_unobserved); extra_env: for both nodes."""
+    observe=False: the probe takes only the results (analyse_unobserved); extra_env: for both nodes;
+    composed: both nodes in one process on one executor (arm_sim.compose; its CPU is shown as the
+    simulator's, the controller's as 0)."""
     import rclpy
     sim_ex, ctl_ex = executor.split(":") if ":" in executor else (executor, executor)
     env = {**loopback_env(domain=DOMAIN), **(extra_env or {})}
@@ -406,8 +409,12 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
     else:
         ctl_name, ctl_params, server = "nops_planner", {"mode": "lockstep", "plant.substeps": int(substeps)}, \
             "nops_planner"
-    nodes = [NodeProcess("arm_sim", sim_params, env=sim_env, log_dir=log_dir),
-             NodeProcess(ctl_name, ctl_params, env=ctl_env, log_dir=log_dir)]
+    if composed:
+        nodes = [NodeProcess("arm_sim", env=sim_env, log_dir=log_dir,
+                             composed={"arm_sim": sim_params, ctl_name: ctl_params})]
+    else:
+        nodes = [NodeProcess("arm_sim", sim_params, env=sim_env, log_dir=log_dir),
+                 NodeProcess(ctl_name, ctl_params, env=ctl_env, log_dir=log_dir)]
     rclpy.init()
     probe = Probe(server, targets, observe=observe)
     try:
@@ -443,6 +450,8 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
         window = (time.time_ns() - t0_ns) / 1e9
         busy1, total1, steal1 = machine_busy()
         cpu = {n.name: (session_cpu(n.pid) - cpu0[n.name]) / window * 100 for n in nodes}
+        if composed:
+            cpu[ctl_name] = 0.0
         cpu["bench (probe)"] = (self_cpu() - cpu0["bench (probe)"]) / window * 100
         machine = (busy1 - busy0) / max(1.0, total1 - total0) * 100
         out = (analyse if observe else analyse_unobserved)(name, probe, t0_ns, t1_ns, window, cpu, machine,
@@ -520,6 +529,9 @@ def main():
     ap.add_argument("--only", default="", help="comma list of rt100, rt500, lockstep, nops (default all)")
     ap.add_argument("--unobserved", action="store_true",
                     help="also run each lockstep policy loop with the probe taking only the results")
+    ap.add_argument("--composed", action="store_true",
+                    help="also run each lockstep policy loop with the simulator and the policy node in one "
+                         "process (arm_sim.compose, ros2 run adaptive_reach compose)")
     ap.add_argument("--async-baseline", action="store_true",
                     help="also run the lockstep policy loop (events) with rmw_fastrtps' asynchronous "
                          "publication (its default; the nodes choose SYNCHRONOUS)")
@@ -556,15 +568,19 @@ def main():
             print(f"  done: {name} ({o.window:.0f} s)", flush=True)
     lock = []
     if "lockstep" in only:
-        variants = [("", True, None)]
+        variants = [("", True, None, False)]
         if args.unobserved:
-            variants.append((", unobserved", False, None))
+            variants.append((", unobserved", False, None, False))
+        if args.composed:
+            variants += [(f", composed{s}", o, None, True) for s, o, _, _ in list(variants)]
         for ex in executors:
-            for suffix, observe, extra in variants + ([(", async", True, {PUBLICATION_ENV: "ASYNCHRONOUS"})]
-                                                      if args.async_baseline and ex == "events" else []):
+            for suffix, observe, extra, comp in variants + (
+                    [(", async", True, {PUBLICATION_ENV: "ASYNCHRONOUS"}, False)]
+                    if args.async_baseline and ex == "events" else []):
                 name = f"policy, {ex}{suffix}"
                 lock.append(run_loop(name, "lockstep", "policy", ex, dlock, record=record, log_root=log_root,
-                                     targets=targets, priority=args.priority, observe=observe, extra_env=extra))
+                                     targets=targets, priority=args.priority, observe=observe, extra_env=extra,
+                                     composed=comp))
                 print(f"  done: lockstep {name}", flush=True)
     if "nops" in only:
         A = make_target_sets(ArmParams())["A"][None, :]

@@ -26,20 +26,30 @@ def add_arguments(p) -> None:
     p.add_argument("--no-tuner", action="store_true", help="do not start the tuner")
     p.add_argument("--loopback", action="store_true", help="keep DDS on this machine (as the tests do)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: Ctrl-C)")
+    p.add_argument("--compose", action="store_true",
+                   help="the simulator and the policy node in one process (arm_sim.compose; lockstep "
+                        "1.4-1.5x the steps/s, see benchmarks/bench_ros_loop.py --composed)")
 
 
 def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=None, log_dir=None,
-                 tuner_params: dict | None = None):
+                 tuner_params: dict | None = None, compose: bool = False):
     """The node processes of the live system (arm_sim, nops_planner, xcsf_policy, ceps_tuner).
 
-    tuner_params: extra ROS parameters of the tuner (over TUNER_DEFAULTS)."""
+    tuner_params: extra ROS parameters of the tuner (over TUNER_DEFAULTS); compose: arm_sim and
+    xcsf_policy share one process ("arm_sim+xcsf_policy")."""
     from reach_cli.processes import NodeProcess
     policy = str(Path(policy).resolve())
     bag_dir = str(Path(bag_dir).resolve())
     log_dir = log_dir or Path(bag_dir) / "logs"
-    nodes = [NodeProcess("arm_sim", {"mode": mode, "bag_dir": bag_dir}, env=env, log_dir=log_dir),
-             NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir),
-             NodeProcess("xcsf_policy", {"policy_file": policy}, env=env, log_dir=log_dir)]
+    sim, pol = {"mode": mode, "bag_dir": bag_dir}, {"policy_file": policy}
+    if compose:
+        nodes = [NodeProcess("arm_sim+xcsf_policy", env=env, log_dir=log_dir,
+                             composed={"arm_sim": sim, "xcsf_policy": pol}),
+                 NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir)]
+    else:
+        nodes = [NodeProcess("arm_sim", sim, env=env, log_dir=log_dir),
+                 NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir),
+                 NodeProcess("xcsf_policy", pol, env=env, log_dir=log_dir)]
     if tuner:
         params = {"policy_file": policy, "online": True,
                   "save_dir": str(Path(bag_dir).parent.parent / "policies" / "versions"),
@@ -52,7 +62,8 @@ def run(args) -> int:
     from reach_cli.processes import loopback_env
 
     env = loopback_env() if args.loopback else None
-    nodes = start_system(args.mode, args.policy, args.bag_dir, tuner=not args.no_tuner, env=env)
+    nodes = start_system(args.mode, args.policy, args.bag_dir, tuner=not args.no_tuner, env=env,
+                         compose=args.compose)
     print("bringup: " + ", ".join(f"{n.name} (pid {n.pid})" for n in nodes) +
           f"; logs in {Path(args.bag_dir).resolve() / 'logs'}; Ctrl-C stops", flush=True)
     stop = {"now": False}

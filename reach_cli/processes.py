@@ -50,13 +50,31 @@ def node_command(name: str, params: Optional[dict] = None) -> list[str]:
     return cmd
 
 
+def compose_command(params_by_node: dict) -> list[str]:
+    """The command line running several nodes in one process (arm_sim.compose), each with its own
+    parameter overrides (node name -> params; ROS's NODE:NAME:=VALUE prefix)."""
+    for name in params_by_node:
+        if name not in NODES:
+            raise ValueError(f"unknown node {name!r} (one of {', '.join(NODES)})")
+    exe = shutil.which("compose")
+    cmd = [exe] if exe and Path(exe).parent.name == "adaptive_reach" else [sys.executable, "-m", "arm_sim.compose"]
+    cmd += list(params_by_node)
+    args = [["-p", f"{n}:{k}:={_format_value(v)}"] for n, p in params_by_node.items() for k, v in (p or {}).items()]
+    if args:
+        cmd.append("--ros-args")
+        for a in args:
+            cmd += a
+    return cmd
+
+
 class NodeProcess:
-    """One node as a child process; its output goes to a log file."""
+    """One node as a child process; its output goes to a log file.  With composed (node name ->
+    params), those nodes share the one process (arm_sim.compose) and name is the log's name."""
 
     def __init__(self, name: str, params: Optional[dict] = None, env: Optional[dict] = None,
-                 log_dir: Optional[Path] = None):
+                 log_dir: Optional[Path] = None, composed: Optional[dict] = None):
         self.name = name
-        self.cmd = node_command(name, params)
+        self.cmd = compose_command(composed) if composed else node_command(name, params)
         self.log_path = None
         out = subprocess.DEVNULL
         if log_dir is not None:

@@ -1,0 +1,79 @@
+"""arm_sim.compose: several nodes in one process (ros2 run adaptive_reach compose ...; bringup --compose)."""
+
+import os
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from arm_sim import bags, make_target_sets, rollout
+from conftest import ROOT, needs_ros
+
+
+def test_node_names_are_checked_before_any_ros_starts():
+    from arm_sim.compose import main, node_names
+    assert node_names(["arm_sim", "xcsf_policy", "--ros-args", "-p", "arm_sim:mode:=lockstep"]) == \
+        ["arm_sim", "xcsf_policy"]
+    for argv, why in ((["--ros-args"], "no node"), (["arm_sim", "rviz"], "unknown node"),
+                      (["arm_sim", "arm_sim"], "twice")):
+        with pytest.raises(ValueError, match=why):
+            node_names(argv)
+    assert main(["compose", "nonsense"]) == 2
+
+
+def test_compose_command_routes_each_parameter_to_its_node():
+    from reach_cli.processes import compose_command
+    cmd = compose_command({"arm_sim": {"mode": "lockstep", "record": False}, "xcsf_policy": {"policy_file": "p.npz"}})
+    i = cmd.index("--ros-args")
+    assert cmd[i - 2:i] == ["arm_sim", "xcsf_policy"]
+    assert cmd[i + 1:] == ["-p", "arm_sim:mode:=lockstep", "-p", "arm_sim:record:=false",
+                           "-p", "xcsf_policy:policy_file:=p.npz"]
+    with pytest.raises(ValueError, match="unknown node"):
+        compose_command({"rviz": {}})
+
+
+@needs_ros
+@pytest.mark.ros
+def test_bringup_compose_reaches_as_in_process_with_each_node_s_parameters(tmp_path):
+    """bringup --compose: the simulator and the policy node in one process, the planner in its own.
+    A Reach goal to an L target is reached with the in-process J; the bag lands in the simulator's
+    bag_dir (its parameter) and records the policy file's version (the policy node's parameter)."""
+    import rclpy
+    from reach_cli.cmd_bringup import start_system
+    from reach_cli.processes import loopback_env
+    from xcsf_policy.policy import XCSFPolicy
+    path = ROOT / "policies" / "pi_dagger.npz"
+    policy = XCSFPolicy.load(path)
+    L = make_target_sets(policy.params)["L"]
+    res = rollout(policy.params, policy, L)
+    b = int(np.flatnonzero(res.reached)[0])
+    env = loopback_env(domain=100 + os.getpid() % 10)
+    live = tmp_path / "bags" / "live"
+    nodes = start_system("lockstep", str(path), str(live), tuner=False, env=env, compose=True)
+    assert [n.name for n in nodes] == ["arm_sim+xcsf_policy", "nops_planner"]
+    old = os.environ.get("ROS_DOMAIN_ID")
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    rclpy.init()
+    from reach_cli.ros_client import RosClient
+    client = RosClient("test_compose_client")
+    try:
+        assert client.wait_for_simulator(30.0), nodes[0].log()
+        ok, result = client.reach(L[b], controller="policy", timeout=60.0)
+        assert ok and result.success, result
+        assert result.result.cost == pytest.approx(float(res.J[b]), abs=1e-9)
+        assert result.result.policy_version == 1 and result.result.controller == "policy"
+        bag = result.result.bag_path
+        assert bag.startswith(str(live)), bag
+        eps = bags.read_episodes(bag)
+        assert len(eps) == 1 and eps[0].complete and eps[0].steps == result.result.steps
+        assert all(n.alive() for n in nodes)
+    finally:
+        client.close()
+        rclpy.try_shutdown()
+        if old is None:
+            os.environ.pop("ROS_DOMAIN_ID", None)
+        else:
+            os.environ["ROS_DOMAIN_ID"] = old
+        codes = [n.stop() for n in nodes]
+    assert codes[0] == 0, nodes[0].log()
