@@ -26,7 +26,7 @@ Goals (issue 8): 100 Hz with p99 jitter <= 1 ms and no missed deadline over a mi
 500 Hz runs set plant.substeps 1 (dt_control 2 ms = the period), so simulated time keeps wall time.
 --priority fifo|nice raises the nodes' scheduling (root) to show what the code does on a loaded machine.
 --unobserved adds lockstep runs whose probe takes the results only (every state and command then goes
-to one reader, not two); --composed the same lockstep runs with the simulator and the policy node in one
+to one reader, not two); --composed the same realtime and lockstep runs with the simulator and the policy node in one
 process (arm_sim.compose: DDS hands their messages over inside the process); --async-baseline one with rmw_fastrtps' asynchronous publication (its default;
 arm_sim.convert.run_node makes the nodes synchronous).
 Run: python benchmarks/bench_ros_loop.py [--quick] [--duration S] [--duration-500 S] [--lockstep S]
@@ -530,8 +530,8 @@ def main():
     ap.add_argument("--unobserved", action="store_true",
                     help="also run each lockstep policy loop with the probe taking only the results")
     ap.add_argument("--composed", action="store_true",
-                    help="also run each lockstep policy loop with the simulator and the policy node in one "
-                         "process (arm_sim.compose, ros2 run adaptive_reach compose)")
+                    help="also run each loop (realtime and lockstep policy) with the simulator and the policy "
+                         "node in one process (arm_sim.compose, ros2 run adaptive_reach compose)")
     ap.add_argument("--async-baseline", action="store_true",
                     help="also run the lockstep policy loop (events) with rmw_fastrtps' asynchronous "
                          "publication (its default; the nodes choose SYNCHRONOUS)")
@@ -560,12 +560,14 @@ def main():
         if key not in only:
             continue
         for ex in executors:
-            name = f"{rate:.0f} Hz, {ex}"
-            o = run_loop(name, "realtime", "policy", ex, seconds, rate=rate, substeps=substeps, record=record,
-                         log_root=log_root, targets=targets, priority=args.priority)
-            rt.append(o)
-            rt_rates.append(rate)
-            print(f"  done: {name} ({o.window:.0f} s)", flush=True)
+            for comp in ((False, True) if args.composed else (False,)):
+                name = f"{rate:.0f} Hz, {ex}" + (", composed" if comp else "")
+                o = run_loop(name, "realtime", "policy", ex, seconds, rate=rate, substeps=substeps,
+                             record=record, log_root=log_root, targets=targets, priority=args.priority,
+                             composed=comp)
+                rt.append(o)
+                rt_rates.append(rate)
+                print(f"  done: {name} ({o.window:.0f} s)", flush=True)
     lock = []
     if "lockstep" in only:
         variants = [("", True, None, False)]
@@ -596,7 +598,7 @@ def main():
                             ["run", "run / in episodes / episodes", "rate (Hz)", "|jitter| med/p99/max (us)",
                              "answer med/p99/max (us)", "seen here med/p99/max (us)",
                              "missed (late here)", "CPU % sim / policy / probe", "machine busy"]))
-        base = {(r, o.name.split(", ")[1]): o for o, r in zip(rt, rt_rates)}
+        base = {(r, ", ".join(o.name.split(", ")[1:])): o for o, r in zip(rt, rt_rates)}
         for rate in sorted(set(rt_rates)):
             ev = base.get((rate, "events"))
             for ex in executors:
