@@ -10,6 +10,44 @@ from typing import Callable, Optional
 import numpy as np
 
 
+#: GoalStatus values of a finished goal (action_msgs/msg/GoalStatus: SUCCEEDED, CANCELED, ABORTED)
+TERMINAL_STATUS = (4, 5, 6)
+STATUS_UNKNOWN = 0
+#: s after which a result request is sent again: once the goal's status says it is over, and at the latest
+RESULT_RETRY_TERMINAL, RESULT_RETRY = 0.2, 5.0
+
+
+def wait_for_result(handle, call: Callable, timeout: float, what: str = "action", period: float = 0.002):
+    """The wrapped result (status, result) of an accepted goal (a rclpy ClientGoalHandle).
+
+    A result request or its answer can be lost: rmw_fastrtps drops a reply whose reader it has not
+    matched yet ("failed to send response"), e.g. to a client process that just started on a loaded
+    machine, and the client would wait for ever. So the request is sent again RESULT_RETRY_TERMINAL s
+    after the goal's status (its own topic) says the goal is over, and every RESULT_RETRY s regardless;
+    the first answer wins (the server keeps a finished goal's result for a while: arm_sim.reach_server
+    .RESULT_TIMEOUT). call(fn) runs fn under the caller's spin lock. TimeoutError after timeout s, or if
+    the server no longer knows the goal (its result expired before a request got through)."""
+    futures = [call(handle.get_result_async)]
+    asked = time.monotonic()
+    end = asked + timeout
+    while True:
+        done = next((f for f in futures if f.done()), None)
+        if done is not None:
+            break
+        now = time.monotonic()
+        if now >= end:
+            raise TimeoutError(f"{what} result not received in {timeout:g} s")
+        over = handle.status in TERMINAL_STATUS
+        if now - asked >= (RESULT_RETRY_TERMINAL if over else RESULT_RETRY):
+            futures.append(call(handle.get_result_async))
+            asked = now
+        time.sleep(period)
+    wrapped = done.result()
+    if wrapped.status == STATUS_UNKNOWN:
+        raise TimeoutError(f"{what} result lost: the server no longer knows the goal")
+    return wrapped
+
+
 class RosClient:
     """Reset/command/observe the simulator, send Reach and Adapt goals, publish /goal points.
 
@@ -148,10 +186,7 @@ class RosClient:
         handle = fut.result()
         if not handle.accepted:
             return False, "goal rejected"
-        res_fut = self._call(handle.get_result_async)
-        if not self.wait(res_fut.done, timeout):
-            raise TimeoutError(f"{what} result not received")
-        return True, res_fut.result().result
+        return True, wait_for_result(handle, self._call, timeout, what).result
 
     def reach(self, target, controller: str = "policy", time_limit: float = 0.0,
               feedback: Optional[Callable] = None, timeout: float = 120.0):

@@ -159,3 +159,52 @@ def test_reproduce_trainings_in_worker_processes_equal_in_process_training(tmp_p
         assert a.keys() == b.keys() and all(np.array_equal(a[n], b[n]) for n in a)
     assert policies[2]["relative"].settings.relative and policies[2]["relative"].n_classifiers <= 300
     assert not policies[2]["plain"].settings.relative
+
+
+class _Future:
+    def __init__(self, value=None):
+        self.value = value
+
+    def done(self):
+        return self.value is not None
+
+    def result(self):
+        return self.value
+
+
+class _Handle:
+    """A ClientGoalHandle whose first result request is lost; later ones are answered at once."""
+
+    def __init__(self, status_after=0.05, answer=None):
+        import time
+        self.t0, self.status_after, self.requests = time.monotonic(), status_after, 0
+        self.answer = answer
+
+    @property
+    def status(self):
+        import time
+        return 4 if time.monotonic() - self.t0 >= self.status_after else 2   # SUCCEEDED, else EXECUTING
+
+    def get_result_async(self):
+        self.requests += 1
+        return _Future() if self.requests == 1 else _Future(self.answer)
+
+
+def test_a_lost_result_is_asked_for_again_once_the_goal_is_over():
+    """reach_cli.ros_client.wait_for_result: a result response lost to DDS discovery (rmw_fastrtps
+    drops a reply to a reader it has not matched) is asked for again once the goal's status is
+    terminal; an expired goal (status unknown) and no answer at all are clear errors."""
+    import time
+    from types import SimpleNamespace
+    from reach_cli import ros_client
+    call = lambda fn: fn()     # noqa: E731
+    h = _Handle(answer=SimpleNamespace(status=4, result="done"))
+    t0 = time.monotonic()
+    assert ros_client.wait_for_result(h, call, 5.0).result == "done"
+    assert h.requests == 2 and time.monotonic() - t0 < 1.0     # asked again ~0.2 s after SUCCEEDED
+    with pytest.raises(TimeoutError, match="no longer knows"):
+        ros_client.wait_for_result(_Handle(answer=SimpleNamespace(status=0, result=None)), call, 5.0)
+    never = _Handle(status_after=1e9)
+    never.get_result_async = lambda: _Future()
+    with pytest.raises(TimeoutError, match="not received in 0.3 s"):
+        ros_client.wait_for_result(never, call, 0.3)

@@ -48,7 +48,7 @@ def test_bringup_compose_reaches_as_in_process_with_each_node_s_parameters(tmp_p
     L = make_target_sets(policy.params)["L"]
     res = rollout(policy.params, policy, L)
     b = int(np.flatnonzero(res.reached)[0])
-    env = loopback_env(domain=100 + os.getpid() % 10)
+    env = loopback_env(domain=int(os.environ["ROS_DOMAIN_ID"]))   # the suite's: no other node runs now
     live = tmp_path / "bags" / "live"
     nodes = start_system("lockstep", str(path), str(live), tuner=False, env=env, compose=True)
     assert [n.name for n in nodes] == ["arm_sim+xcsf_policy", "nops_planner"]

@@ -169,12 +169,12 @@ def test_finished_goals_are_dropped_after_the_result_timeout(system):
     from arm_sim.reach_server import RESULT_TIMEOUT
     sim, pol, client = system
     target, _, _ = reached_target()
+    t0 = time.monotonic()       # before the goal: it ends later, and is kept RESULT_TIMEOUT s from there
     ok, res = client.reach(target, controller="policy")
     assert ok and res.success
     assert len(pol.reach.action._goal_handles) == 1         # still there for a late result request
-    t0 = time.monotonic()
     assert client.wait(lambda: not pol.reach.action._goal_handles, RESULT_TIMEOUT + 5.0)
-    assert time.monotonic() - t0 >= 0.5 * RESULT_TIMEOUT
+    assert time.monotonic() - t0 >= RESULT_TIMEOUT
 
 
 def test_the_workspace_policy_reaches_a_T_target_over_ROS_as_in_process(ros_context, tmp_path):
