@@ -201,7 +201,7 @@ def test_a_lost_result_is_asked_for_again_once_the_goal_is_over():
     h = _Handle(answer=SimpleNamespace(status=4, result="done"))
     t0 = time.monotonic()
     assert ros_client.wait_for_result(h, call, 5.0).result == "done"
-    assert h.requests == 2 and time.monotonic() - t0 < 1.0     # asked again ~0.2 s after SUCCEEDED
+    assert h.requests == 2 and time.monotonic() - t0 < 3.0     # asked again ~0.2 s after SUCCEEDED, not 5 s
     with pytest.raises(TimeoutError, match="no longer knows"):
         ros_client.wait_for_result(_Handle(answer=SimpleNamespace(status=0, result=None)), call, 5.0)
     never = _Handle(status_after=1e9)

@@ -151,8 +151,15 @@ def test_realtime_mode_steps_at_the_control_rate(ros_context, tmp_path):
         assert wait_for(lambda: len(client.states) > 5, 5.0)
         n0, t0 = len(client.states), time.monotonic()
         time.sleep(1.0)
-        rate = (len(client.states) - n0) / (time.monotonic() - t0)
-        assert 80.0 <= rate <= 115.0, rate
+        got = [m for m in client.states[n0:] if m.episode_id == res.episode_id]
+        # The timer's period from the states' stamps: a loaded machine delays or skips some ticks (a
+        # suite run here once saw 71 states in the second), but most come 10 ms apart.  The rate itself
+        # is the benchmark's (benchmarks/bench_ros_loop.py), not a unit test's.
+        stamps = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in got])
+        period_ms = float(np.median(np.diff(stamps))) / 1e6
+        assert 8.0 <= period_ms <= 12.5, period_ms
+        assert len(got) / (time.monotonic() - t0) <= 115.0 and len(got) >= 40, len(got)
+        assert all(b.step > a.step for a, b in zip(got, got[1:]))
         # The one command is held: every step after the first counts as a missed deadline.
         assert sim.sim.missed_deadlines > 50
     finally:
