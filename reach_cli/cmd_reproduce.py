@@ -27,6 +27,7 @@ import math
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -111,28 +112,34 @@ class _Trainer:
         return pol, time.perf_counter() - t0
 
 
-def _read_training_set(demo_dirs, relabel_dirs) -> list:
+def _read_training_set(demo_dirs, relabel_dirs, cache: Optional[dict] = None) -> list:
     """The demonstrations (complete episodes) of demo_dirs, then the relabelled states of relabel_dirs,
-    in that order (the order the samples are learned in)."""
+    in that order (the order the samples are learned in). cache: folder reads kept for later calls."""
     from arm_sim import bags
+    cache = {} if cache is None else cache
     episodes = []
-    for d in demo_dirs:
-        episodes += bags.read_episodes(d, complete_only=True)
-    for d in relabel_dirs:
-        episodes += bags.read_episodes(d)
+    for dirs, complete in ((demo_dirs, True), (relabel_dirs, False)):
+        for d in dirs:
+            if (d, complete) not in cache:
+                cache[d, complete] = bags.read_episodes(d, complete_only=complete)
+            episodes += cache[d, complete]
     return episodes
 
 
-def _train_job(job: dict) -> float:
-    """A worker's training: reads its bags, trains as _Trainer does (same seed, so the same policy as
-    in-process), saves the policy to job["out"] (the parent loads the file: no policy crosses the pipe);
-    returns the training's wall time."""
+def _train(job: dict, show: bool = True, cache: Optional[dict] = None):
+    """(policy, training wall time) of one training job (_Trainings.submit's dict), as _Trainer trains."""
     from arm_sim import ArmParams
     from xcsf_policy.policy import PolicySettings
     settings = None if job["settings"] is None else PolicySettings(**job["settings"])
     train = _Trainer(ArmParams.from_dict(job["params"]), job["iterations"], job["seed"], settings=settings,
                      population=job["population"])
-    pol, wall = train(_read_training_set(job["demo_dirs"], job["relabel_dirs"]), job["key"], show=False)
+    return train(_read_training_set(job["demo_dirs"], job["relabel_dirs"], cache), job["key"], show=show)
+
+
+def _train_job(job: dict) -> float:
+    """A worker's training: the same policy as in-process (same seed), saved to job["out"] (the parent
+    loads the file: no policy crosses the pipe); returns the training's wall time."""
+    pol, wall = _train(job, show=False)
     pol.save(job["out"])
     return wall
 
@@ -142,13 +149,14 @@ class _Trainings:
     with jobs > 1 they are all submitted at once to a process pool and each stage takes its policies as
     they finish, so the later stages' trainings run while the earlier stages evaluate theirs. Each
     training is seeded on its own, so the policies are the ones in-process training gives (jobs = 1:
-    trained in this process when asked for, with a progress bar)."""
+    trained in this process when asked for, with a progress bar, each bag folder read once)."""
 
     def __init__(self, p, jobs: int, folder: Path):
         from arm_sim.parallel import make_executor
-        self.p, self.folder, self.jobs = p, folder, jobs
+        self.p, self.folder = p, folder
         self.executor = make_executor(jobs) if jobs > 1 else None
         self.pending: dict = {}
+        self._episodes: dict = {}
 
     def submit(self, key: str, demo_dirs, relabel_dirs, iterations: int, seed: int, settings=None,
                population=None) -> None:
@@ -161,13 +169,10 @@ class _Trainings:
 
     def get(self, key: str):
         """(policy, training wall time) of a submitted training, waiting for it if need be."""
-        from xcsf_policy.policy import PolicySettings, XCSFPolicy
+        from xcsf_policy.policy import XCSFPolicy
         job, fut = self.pending.pop(key)
         if fut is None:
-            settings = None if job["settings"] is None else PolicySettings(**job["settings"])
-            train = _Trainer(self.p, job["iterations"], job["seed"], settings=settings,
-                             population=job["population"])
-            return train(_read_training_set(job["demo_dirs"], job["relabel_dirs"]), key)
+            return _train(job, cache=self._episodes)
         t0 = time.perf_counter()
         wall = fut.result()
         waited = time.perf_counter() - t0

@@ -11,8 +11,10 @@ import time
 from pathlib import Path
 from typing import Optional
 
+from arm_sim.compose import NODE_CLASSES
+
 ROOT = Path(__file__).resolve().parent.parent
-NODES = ("arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner")
+NODES = tuple(NODE_CLASSES)      # arm_sim, nops_planner, xcsf_policy, ceps_tuner
 
 
 def loopback_env(env: Optional[dict] = None, domain: Optional[int] = None) -> dict:
@@ -37,34 +39,38 @@ def _format_value(v) -> str:
     return repr(v)
 
 
-def node_command(name: str, params: Optional[dict] = None) -> list[str]:
-    """The command line running node `name` with parameter overrides (ros2 run layout if found)."""
+def _check_node(name: str) -> None:
     if name not in NODES:
         raise ValueError(f"unknown node {name!r} (one of {', '.join(NODES)})")
-    exe = shutil.which(name)
-    cmd = [exe] if exe and Path(exe).parent.name == "adaptive_reach" else [sys.executable, "-m", f"{name}.node"]
-    if params:
-        cmd.append("--ros-args")
-        for k, v in params.items():
-            cmd += ["-p", f"{k}:={_format_value(v)}"]
-    return cmd
+
+
+def _program(executable: str, module: str) -> list[str]:
+    """The installed `ros2 run adaptive_reach` executable if it is on the PATH, else python -m module."""
+    exe = shutil.which(executable)
+    return [exe] if exe and Path(exe).parent.name == "adaptive_reach" else [sys.executable, "-m", module]
+
+
+def _ros_args(params: dict) -> list[str]:
+    """--ros-args -p NAME:=VALUE ... (nothing for no parameters)."""
+    out = []
+    for k, v in params.items():
+        out += ["-p", f"{k}:={_format_value(v)}"]
+    return ["--ros-args", *out] if out else []
+
+
+def node_command(name: str, params: Optional[dict] = None) -> list[str]:
+    """The command line running node `name` with parameter overrides (ros2 run layout if found)."""
+    _check_node(name)
+    return _program(name, f"{name}.node") + _ros_args(params or {})
 
 
 def compose_command(params_by_node: dict) -> list[str]:
     """The command line running several nodes in one process (arm_sim.compose), each with its own
     parameter overrides (node name -> params; ROS's NODE:NAME:=VALUE prefix)."""
     for name in params_by_node:
-        if name not in NODES:
-            raise ValueError(f"unknown node {name!r} (one of {', '.join(NODES)})")
-    exe = shutil.which("compose")
-    cmd = [exe] if exe and Path(exe).parent.name == "adaptive_reach" else [sys.executable, "-m", "arm_sim.compose"]
-    cmd += list(params_by_node)
-    args = [["-p", f"{n}:{k}:={_format_value(v)}"] for n, p in params_by_node.items() for k, v in (p or {}).items()]
-    if args:
-        cmd.append("--ros-args")
-        for a in args:
-            cmd += a
-    return cmd
+        _check_node(name)
+    prefixed = {f"{n}:{k}": v for n, p in params_by_node.items() for k, v in (p or {}).items()}
+    return _program("compose", "arm_sim.compose") + list(params_by_node) + _ros_args(prefixed)
 
 
 class NodeProcess:

@@ -1,8 +1,6 @@
 """arm_sim.compose: several nodes in one process (ros2 run adaptive_reach compose ...; bringup --compose)."""
 
 import os
-import sys
-import time
 
 import numpy as np
 import pytest
