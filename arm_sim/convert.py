@@ -138,6 +138,15 @@ def now_ns_function(node):
     active = getattr(clock, "ros_time_is_active", None)
     if clock.clock_type != rclpy.clock.ClockType.ROS_TIME or active is None:
         return lambda: clock.now().nanoseconds
+    # The node's TimeSource is what switches its clock to /clock time (use_sim_time), and it keeps the
+    # switch in a plain attribute: ~0.1 us to read against ~5 us for the clock's own property, which
+    # locks the clock's handle (three reads per control step).
+    source = getattr(node, "_time_source", None)
+    if source is not None and isinstance(getattr(source, "ros_time_is_active", None), bool) \
+            and clock in getattr(source, "_associated_clocks", ()):
+        def now_ns() -> int:
+            return clock.now().nanoseconds if source.ros_time_is_active else time.time_ns()
+        return now_ns
 
     def now_ns() -> int:
         return clock.now().nanoseconds if clock.ros_time_is_active else time.time_ns()

@@ -101,6 +101,17 @@ def hand_kinematics(p: ArmParams, q: np.ndarray, qd: np.ndarray) -> tuple[np.nda
             -p.l1 * s1 * w1 - p.l2 * s12 * w12, p.l1 * c1 * w1 + p.l2 * c12 * w12)
 
 
+def hand_kinematics_single(p: ArmParams, q1: float, q2: float, w1: float, w2: float
+                           ) -> tuple[float, float, float, float]:
+    """hand_kinematics of one arm in scalar arithmetic, (x, y, vx, vy) as floats: the same expressions
+    in the same order, with math's cosine and sine (numpy's per-call overhead dominates at B = 1: ~3
+    vs ~25 us; the tests check the two agree)."""
+    q12, w12 = q1 + q2, w1 + w2
+    c1, s1, c12, s12 = math.cos(q1), math.sin(q1), math.cos(q12), math.sin(q12)
+    return (p.l1 * c1 + p.l2 * c12, p.l1 * s1 + p.l2 * s12,
+            -p.l1 * s1 * w1 - p.l2 * s12 * w12, p.l1 * c1 * w1 + p.l2 * c12 * w12)
+
+
 def _ik_angles(p: ArmParams, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Elbow-flexed IK without checks: (q1 wrapped to [-pi, pi), q2, cos q2 before clipping)."""
     x, y = xy[..., 0], xy[..., 1]

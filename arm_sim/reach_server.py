@@ -28,9 +28,12 @@ from . import cdr, convert
 from .simulator import validate_target
 
 
-#: Reach feedback at most this often (s): a feedback message per control step would double the
-#: traffic of a 1 kHz lockstep loop for a client that draws a progress bar
-FEEDBACK_PERIOD = 0.02
+#: Reach feedback at most this often (s), the first one period after the episode's first command: a
+#: feedback message per control step would double the traffic of a 1 kHz lockstep loop for a client
+#: that draws a progress bar, and each one wakes every action client's process (~15 % of a composed
+#: lockstep loop's time went to a feedback at step 0 and every 20 ms, benchmarks/bench_ros_loop.py);
+#: 20 a second is smooth enough for a person watching
+FEEDBACK_PERIOD = 0.05
 
 #: How long (s) the Reach action server keeps a finished goal (its status and result) for clients that
 #: ask for the result late.  rclpy's default, 900 s, kept every goal of the last 15 minutes in the
@@ -271,11 +274,14 @@ class ReachServer:
         if act is None or step <= act.last_step:
             return
         act.last_step = step
-        u = np.clip(np.asarray(act.command(state), dtype=float), 0.0, 1.0)
+        u = np.asarray(act.command(state), dtype=float)
+        u = np.minimum(np.maximum(u, 0.0), 1.0)     # np.clip's result, a few us cheaper on 6 values
         self.command_pub.publish(convert.command_cdr(self._now_ns(), u,
                                                      act.controller, self._version(), act.episode_id, step))
         now = time.monotonic()
-        if act.goal_handle is not None and (step == 0 or now - act.last_feedback >= FEEDBACK_PERIOD):
+        if act.last_feedback == -math.inf:
+            act.last_feedback = now                 # the first feedback one period into the episode
+        elif act.goal_handle is not None and now - act.last_feedback >= FEEDBACK_PERIOD:
             act.last_feedback = now
             fb = Reach.Feedback()
             fb.distance = float(np.linalg.norm(state["hand"] - act.target))

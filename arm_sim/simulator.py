@@ -26,7 +26,7 @@ import numpy as np
 
 from . import bags, cdr
 from .params import ArmParams
-from .plant import PlantState, control_step, hand_position, hand_velocity, inverse_kinematics, reachable
+from .plant import PlantState, control_step, hand_kinematics_single, inverse_kinematics, reachable
 
 #: The GIL switch interval (s) a background recorder sets if lower than the current one: a thread waiting
 #: for the GIL gets it from a busy one only after this long.  CPython's default 5 ms let the writer delay
@@ -345,8 +345,10 @@ class Simulator:
 
     def _set_state(self, state: PlantState) -> None:
         self.state = state
-        self._hand = hand_position(self.params, state.q)[0]
-        self._hand_velocity = hand_velocity(self.params, state.q, state.qd)[0]
+        (q1, q2), (w1, w2) = state.q[0].tolist(), state.qd[0].tolist()
+        x, y, vx, vy = hand_kinematics_single(self.params, q1, q2, w1, w2)
+        self._hand = np.array([x, y])
+        self._hand_velocity = np.array([vx, vy])
 
     def in_goal(self) -> bool:
         """arm_sim.task.in_goal for this arm, from the kinematics computed once per state (the same

@@ -186,6 +186,21 @@ def test_batch_of_one_equals_a_row_of_a_batch():
         np.testing.assert_allclose(one.a, batch.a[3:4], rtol=0, atol=1e-13)
 
 
+def test_scalar_hand_kinematics_agree_with_the_batched_ones():
+    """plant.hand_kinematics_single (the simulator's per-step kinematics) against hand_kinematics and
+    hand_position / hand_velocity: the same expressions, math's sines against numpy's (equal here,
+    within 2 ulp wherever they might differ)."""
+    from arm_sim.plant import hand_kinematics, hand_kinematics_single
+    p = ArmParams()
+    rng = np.random.default_rng(16)
+    q, qd = rng.uniform(-3.5, 3.5, (5000, 2)), rng.uniform(-15.0, 15.0, (5000, 2))
+    batched = np.stack(hand_kinematics(p, q, qd), axis=-1)
+    scalar = np.array([hand_kinematics_single(p, *q[i], *qd[i]) for i in range(len(q))])
+    np.testing.assert_array_max_ulp(scalar, batched, maxulp=2)
+    np.testing.assert_array_max_ulp(scalar[:, :2], hand_position(p, q), maxulp=2)
+    np.testing.assert_array_max_ulp(scalar[:, 2:], hand_velocity(p, q, qd), maxulp=2)
+
+
 def test_control_step_equals_substeps_of_plant_step():
     rng = np.random.default_rng(7)
     q, qd = random_states(rng, 5)

@@ -1,6 +1,7 @@
 """The XCSF reaching policy: features, default action, parameter vector, files, runtime updates."""
 
 import json
+import math
 import zipfile
 
 import numpy as np
@@ -42,6 +43,31 @@ def test_features_normalise_by_the_workspace_and_velocity_bound():
     grid = make_target_sets(P)["T"]
     xt = f(np.zeros((len(grid), 2)), np.zeros((len(grid), 2)), grid)
     assert np.all(np.abs(xt[:, 0:2]) <= 1.0 + 1e-9)
+
+
+@pytest.mark.parametrize("name", ["pi_dagger.npz", "pi_workspace.npz"])
+def test_the_per_step_command_is_the_batched_policy_s(name):
+    """XCSFPolicy.command (the node's per-step call: scalar features, XCSF.predict_one) gives act's
+    command for each state, with absolute (pi_dagger) and relative (pi_workspace) inputs, and
+    refuses a non-finite state as act does."""
+    from pathlib import Path
+    pol = XCSFPolicy.load(Path(__file__).resolve().parents[1] / "policies" / name)
+    assert pol.settings.relative == (name == "pi_workspace.npz")
+    rng = np.random.default_rng(9)
+    n = 400
+    q = start_state(P, n).q + rng.normal(0, 0.4, size=(n, 2))
+    qd, t = rng.normal(0, 3.0, size=(n, 2)), make_target_sets(P)["T"][rng.integers(0, 25, n)]
+    x = pol.features(q, qd, t)
+    xs = np.array([pol.features.single(*q[i], *qd[i], *t[i]) for i in range(n)])
+    np.testing.assert_array_max_ulp(xs, x, maxulp=2)
+    from arm_sim import PlantState
+    batch = pol.act(PlantState(q, qd, np.zeros((n, 6))), t)
+    one = np.array([pol.command(q[i], qd[i], t[i]) for i in range(n)])
+    np.testing.assert_allclose(one, batch, rtol=0, atol=1e-12)
+    assert np.count_nonzero(np.any(batch > 0.0, axis=1)) > 20
+    assert one.min() >= 0.0 and one.max() <= 1.0
+    with pytest.raises(ValueError, match="finite"):
+        pol.command(q[0], [math.nan, 0.0], t[0])
 
 
 def test_relative_inputs_put_the_scaled_hand_to_target_error_first():

@@ -209,3 +209,35 @@ def test_the_workspace_policy_reaches_a_T_target_over_ROS_as_in_process(ros_cont
         sim.shutdown()
         for node in (sim, pol):
             node.destroy_node()
+
+
+def test_reach_feedback_comes_one_period_into_the_episode_then_once_a_period(ros_context, monkeypatch):
+    """ReachServer's feedback: none with the step-0 command, then at most one per FEEDBACK_PERIOD of
+    wall time (each wakes every action client's process), with the step's distance and time."""
+    import types
+    from rclpy.task import Future
+    from arm_sim import reach_server
+    node = ros_context.create_node("feedback_test")
+    clock = {"t": 100.0}
+    monkeypatch.setattr(reach_server, "time", types.SimpleNamespace(monotonic=lambda: clock["t"]))
+    sent = []
+
+    class Handle:
+        def publish_feedback(self, fb):
+            sent.append((fb.step, fb.distance, fb.elapsed))
+    try:
+        server = reach_server.ReachServer(node, ArmParams(), "policy", start=lambda t: None,
+                                          command=lambda s: np.full(6, 0.5), action=False, goal_topic=False)
+        target = np.array([0.0, 0.4])
+        server.active = reach_server._Active(episode_id=3, target=target, done=Future(),
+                                             command=lambda s: np.full(6, 2.0), controller="policy",
+                                             goal_handle=Handle())
+        period = reach_server.FEEDBACK_PERIOD
+        for step in range(12):
+            server._send({"step": step, "hand": np.array([0.0, 0.3])})
+            clock["t"] += period / 4
+        # steps 0..11 at t = 100 + step * period / 4: feedback at steps 4 and 8 only
+        assert [s for s, _, _ in sent] == [4, 8]
+        assert sent[0][1] == pytest.approx(0.1) and sent[0][2] == pytest.approx(4 * ArmParams().dt_control)
+    finally:
+        node.destroy_node()

@@ -229,6 +229,12 @@ def test_the_hot_path_clock_is_the_node_s_clock(ros_context):
             assert a <= b <= c
         assert sim_time.get_clock().ros_time_is_active
         assert convert.now_ns_function(sim_time)() == sim_time.get_clock().now().nanoseconds == 0
+        # A switch after the function was made (use_sim_time set at run time) is followed at once.
+        wall.set_parameters([Parameter("use_sim_time", value=True)])
+        assert now_ns() == wall.get_clock().now().nanoseconds == 0
+        wall.set_parameters([Parameter("use_sim_time", value=False)])
+        a = time.time_ns()
+        assert a <= now_ns() <= time.time_ns()
     finally:
         wall.destroy_node()
         sim_time.destroy_node()

@@ -423,6 +423,16 @@ def test_param_vector_round_trip_and_locality(trained):
     model.set_param_vector(theta)
 
 
+def test_predict_one_is_predict_of_one_row(trained):
+    rng = np.random.default_rng(15)
+    X = rng.uniform(-1.2, 1.2, (300, N_IN))
+    batch = trained.predict(X)
+    for i in range(len(X)):
+        np.testing.assert_array_equal(trained.predict_one(X[i]), batch[i])
+        np.testing.assert_array_equal(trained.predict_one(X[i]), trained.predict(X[i]))
+    assert np.count_nonzero(np.any(batch != 0.0, axis=1)) > 30        # matched rows among them
+
+
 def test_predict_with_params_uses_each_rows_theta(trained):
     rng = np.random.default_rng(14)
     theta = trained.get_param_vector().copy()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -106,6 +107,8 @@ class Features:
         centre, half = workspace_box(params)
         self.centre = centre
         self.half = half + settings.workspace_margin
+        self._scalars = (*(float(v) for v in self.centre), *(float(v) for v in self.half),
+                         float(settings.error_gain), float(settings.velocity_bound))
 
     def __call__(self, q: np.ndarray, qd: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Inputs (B, 6) from joint angles q (B, 2), velocities qd (B, 2) and targets (B, 2).
@@ -124,6 +127,20 @@ class Features:
                 x[:, j] *= self.settings.error_gain
         np.divide(qd[..., 0], self.settings.velocity_bound, out=x[:, 4])
         np.divide(qd[..., 1], self.settings.velocity_bound, out=x[:, 5])
+        return x
+
+    def single(self, q1: float, q2: float, w1: float, w2: float, tx: float, ty: float) -> list[float]:
+        """The inputs of one state as 6 floats: __call__'s expressions in its order, in scalar
+        arithmetic (math's cosine and sine; the tests check the two agree)."""
+        p = self.params
+        cx, cy, hx, hy, gain, vb = self._scalars
+        q12 = q1 + q2
+        x = [(tx - cx) / hx, (ty - cy) / hy,
+             (p.l1 * math.cos(q1) + p.l2 * math.cos(q12) - cx) / hx,
+             (p.l1 * math.sin(q1) + p.l2 * math.sin(q12) - cy) / hy, w1 / vb, w2 / vb]
+        if self.settings.relative:
+            x[0] = (x[0] - x[2]) * gain
+            x[1] = (x[1] - x[3]) * gain
         return x
 
 
@@ -158,9 +175,12 @@ class XCSFPolicy:
 
     def command(self, q, qd, target) -> np.ndarray:
         """One command (6,) from q (2,), qd (2,), target (2,) (the node's per-step call)."""
-        x = self.features(np.asarray(q, dtype=float)[None], np.asarray(qd, dtype=float)[None],
-                          np.asarray(target, dtype=float)[None])
-        return np.clip(self.model.predict(x[0]), 0.0, 1.0)
+        (q1, q2), (w1, w2), (tx, ty) = (np.asarray(v, dtype=float).reshape(2).tolist() for v in (q, qd, target))
+        x = self.features.single(q1, q2, w1, w2, tx, ty)
+        if not all(map(math.isfinite, x)):
+            raise ValueError("X must be finite")       # XCSF.predict's own check
+        u = self.model.predict_one(np.array(x))
+        return np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)     # np.clip's result, cheaper
 
     def with_samples(self, thetas: np.ndarray, sample_of_episode: np.ndarray) -> Callable:
         """A rollout policy where episode b uses theta = thetas[sample_of_episode[b]] (CEPS batches).

@@ -541,6 +541,16 @@ class XCSF:
                                   self._thr, out[a:b], self._dims)
         return out[0] if single else out
 
+    def predict_one(self, x: np.ndarray) -> np.ndarray:
+        """predict for one state x (n,) float64 that the caller has checked finite and of size n: the
+        same kernel call as predict, without its batch checks (a controller's per-step call)."""
+        out = np.zeros((1, self.n_out))
+        na = self.n_active
+        if na:
+            _k.predict_kernel(x.reshape(1, -1), _NO_GEMM, False, self._cond, self._W, self._fitness, na,
+                              self._thr, out, self._dims)
+        return out[0]
+
     def predict_with_params(self, X, thetas, sample_index, fixed=None) -> np.ndarray:
         """Prediction (B, m) where row b of X (B, n) uses theta = thetas[sample_index[b]].
 
