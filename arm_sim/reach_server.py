@@ -46,6 +46,15 @@ FEEDBACK_PERIOD = 0.05
 #: median): 900 s 3.5-5.5 ms, 2 s 2.0-2.4 ms, 0.5 s 1.2-1.4 ms; 1 s keeps a margin for a slow client.
 RESULT_TIMEOUT = 1.0
 
+#: How long (s) an episode's /arm/reset request waits for its reply before it is sent again, and how
+#: many times it is sent.  A reply normally takes ~2 ms, but rmw_fastrtps drops a service reply to a
+#: client whose reply reader the server has not matched yet ("failed to send response (timeout)" in
+#: the simulator's log), which happens to a controller started moments before its first goal: that
+#: episode then waited for ever (a suite run here: a NOPS goal right after bringup timed out after
+#: 120 s).  A resent reset pre-empts the episode the lost reply belonged to, as any new goal does.
+RESET_REPLY_TIMEOUT = 1.0
+RESET_ATTEMPTS = 3
+
 
 @dataclass
 class _Active:
@@ -60,6 +69,7 @@ class _Active:
     start: Optional[Callable] = None
     last_feedback: float = -math.inf
     timed_out: bool = False      #: ended by the goal's time_limit
+    reset_attempt: int = 0       #: /arm/reset requests sent for this episode (a reply counts for the last)
 
 
 class ReachServer:
@@ -217,15 +227,37 @@ class ReachServer:
         timer = self.node.create_timer(0.05, retry)
 
     def _reset(self, pending: _Active) -> None:
-        pending.start(pending.target)
+        if pending.reset_attempt == 0:
+            pending.start(pending.target)
+        pending.reset_attempt += 1
+        attempt = pending.reset_attempt
         req = ResetArm.Request()
         req.use_default_start = True
         req.target = convert.point(pending.target)
         req.controller = pending.controller
         req.policy_version = int(self._version())
-        self.reset_cli.call_async(req).add_done_callback(lambda f: self._on_reset(pending, f))
+        fut = self.reset_cli.call_async(req)
+        fut.add_done_callback(lambda f: self._on_reset(pending, f, attempt))
+        timer = None
 
-    def _on_reset(self, pending: _Active, fut) -> None:
+        def no_reply():
+            timer.cancel()
+            self.node.destroy_timer(timer)
+            if fut.done() or pending.reset_attempt != attempt or self.active is not pending:
+                return
+            self.reset_cli.remove_pending_request(fut)
+            if attempt < RESET_ATTEMPTS:
+                self.node.get_logger().warning(f"no /arm/reset reply in {RESET_REPLY_TIMEOUT:g} s: "
+                                               f"sending it again ({attempt + 1} of {RESET_ATTEMPTS})")
+                return self._reset(pending)
+            self.active = None
+            _finish(pending, None, f"no /arm/reset reply to {RESET_ATTEMPTS} requests")
+
+        timer = self.node.create_timer(RESET_REPLY_TIMEOUT, no_reply)
+
+    def _on_reset(self, pending: _Active, fut, attempt: int = 0) -> None:
+        if attempt and attempt != pending.reset_attempt:
+            return          # the reply to a request sent again since: the newer one's reply counts
         try:
             resp = fut.result()
         except Exception as exc:  # noqa: BLE001 - reported as the episode's outcome

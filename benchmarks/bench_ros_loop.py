@@ -22,16 +22,19 @@ The baseline of the executor comparison is the EventsExecutor (the nodes' defaul
 ADAPTIVE_REACH_EXECUTOR=single|events chooses a node's executor (arm_sim.convert.run_node); a run
 named SIM:CONTROLLER (e.g. events:single) gives the two nodes different ones.
 Goals (issue 8): 100 Hz with p99 jitter <= 1 ms and no missed deadline over a minute; lockstep
->= 1,000 steps/s with the policy.  Not pinned: the nodes need both cores; the load is printed.
+>= 1,000 steps/s with the policy.  Not pinned (but --pinned): the load is printed.
 500 Hz runs set plant.substeps 1 (dt_control 2 ms = the period), so simulated time keeps wall time.
 --priority fifo|nice raises the nodes' scheduling (root) to show what the code does on a loaded machine.
 --unobserved adds lockstep runs whose probe takes the results only (every state and command then goes
-to one reader, not two); --composed the same realtime and lockstep runs with the simulator and the policy node in one
-process (arm_sim.compose: DDS hands their messages over inside the process); --async-baseline one with rmw_fastrtps' asynchronous publication (its default;
-arm_sim.convert.run_node makes the nodes synchronous).
+to one reader, not two); --layouts separate,composed (the default: both) runs each realtime and lockstep
+loop with the two nodes as two processes and as one (arm_sim.compose: DDS hands their messages over
+inside the process; `adaptive-reach bringup --mode lockstep` runs this layout); --pinned adds the separate lockstep loop
+with both nodes on one core; --async-baseline one with rmw_fastrtps' asynchronous publication (its
+default; arm_sim.convert.run_node makes the nodes synchronous).
 Run: python benchmarks/bench_ros_loop.py [--quick] [--duration S] [--duration-500 S] [--lockstep S]
      [--executors events,single,events:single] [--priority normal|nice|fifo] [--no-record]
-     [--only rt100,rt500,lockstep,nops] [--no-nops] [--unobserved] [--composed] [--async-baseline]
+     [--only rt100,rt500,lockstep,nops] [--no-nops] [--unobserved] [--layouts separate,composed]
+     [--pinned] [--async-baseline]
 """
 
 from __future__ import annotations
@@ -111,6 +114,38 @@ def raise_priority(sid: int, how: str, tids=None, fifo_priority: int = 20) -> st
         except OSError:
             continue
     return f"{how} on {done} threads"
+
+
+def set_affinity(pid: int, cpus: set) -> None:
+    """Every thread of process pid on cpus (a thread that ends meanwhile is skipped)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def pin_loop(node_pids: list) -> None:
+    """The nodes' threads on CPU 0; their child processes (the recorder) and this process on CPU 1:
+    in lockstep the two nodes take turns, and a wake-up on the same core needs no cross-core
+    interrupt."""
+    if os.cpu_count() < 2:
+        return
+    for pid in node_pids:
+        set_affinity(pid, {0})
+        for child in _children(pid):
+            set_affinity(child, {1})
+    set_affinity(os.getpid(), {1})
+
+
+def _children(pid: int) -> list:
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out += [int(c) for c in open(f"/proc/{pid}/task/{task}/children").read().split()]
+        except OSError:
+            pass
+    return out
 
 
 def self_cpu() -> float:
@@ -390,11 +425,12 @@ def turnaround(probe, states, keep) -> dict:
 def run_loop(name: str, mode: str, controller: str, executor: str, seconds: float, rate: float = 100.0,
              substeps: int = 5, record: bool = True, episodes: int = 0, log_root: Path = None,
              targets: np.ndarray = None, priority: str = "normal", observe: bool = True,
-             extra_env: dict = None, composed: bool = False) -> Outcome:
+             extra_env: dict = None, composed: bool = False, pinned: bool = False) -> Outcome:
     """Start the simulator and a controller node, drive episodes for `seconds` (or `episodes`), stop.
     observe=False: the probe takes only the results (analyse_unobserved); extra_env: for both nodes;
     composed: both nodes in one process on one executor (arm_sim.compose; its CPU is shown as the
-    simulator's, the controller's as 0)."""
+    simulator's, the controller's as 0); pinned: after the warm-up, every thread of the node processes
+    on CPU 0, their children (the recorder) and this process on CPU 1 (restored at the end)."""
     import rclpy
     sim_ex, ctl_ex = executor.split(":") if ":" in executor else (executor, executor)
     env = {**loopback_env(domain=DOMAIN), **(extra_env or {})}
@@ -436,6 +472,8 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
         probe.driving = True
         if not wait_until(lambda: len(probe.results) >= 1, 120.0):
             raise RuntimeError(f"{name}: no episode finished during the warm-up; logs in {log_dir}")
+        if pinned:
+            pin_loop([n.pid for n in nodes])
         t0_ns = probe.results[0][0]        # the next episode starts after this result arrived
         cpu0 = {n.name: session_cpu(n.pid) for n in nodes}
         cpu0["bench (probe)"] = self_cpu()
@@ -462,6 +500,8 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
             raise RuntimeError(f"{name}: a node died; logs in {log_dir}")
         return out
     finally:
+        if pinned:
+            set_affinity(os.getpid(), set(range(os.cpu_count())))
         probe.close()
         rclpy.try_shutdown()
         for n in nodes:
@@ -529,9 +569,14 @@ def main():
     ap.add_argument("--only", default="", help="comma list of rt100, rt500, lockstep, nops (default all)")
     ap.add_argument("--unobserved", action="store_true",
                     help="also run each lockstep policy loop with the probe taking only the results")
-    ap.add_argument("--composed", action="store_true",
-                    help="also run each loop (realtime and lockstep policy) with the simulator and the policy "
-                         "node in one process (arm_sim.compose, ros2 run adaptive_reach compose)")
+    ap.add_argument("--layouts", default="separate,composed",
+                    help="process layouts of the realtime and lockstep policy loops: separate (two "
+                         "processes) and/or composed (the simulator and the policy node in one, "
+                         "arm_sim.compose: what `adaptive-reach bringup` runs in lockstep)")
+    ap.add_argument("--composed", action="store_true", help=argparse.SUPPRESS)   # both layouts: the default
+    ap.add_argument("--pinned", action="store_true",
+                    help="also run the separate lockstep loop with both nodes pinned to CPU 0 (every "
+                         "thread) and the probe and the recorder process to CPU 1")
     ap.add_argument("--async-baseline", action="store_true",
                     help="also run the lockstep policy loop (events) with rmw_fastrtps' asynchronous "
                          "publication (its default; the nodes choose SYNCHRONOUS)")
@@ -540,6 +585,10 @@ def main():
     d500 = args.duration_500 or (3.0 if args.quick else 20.0)
     dlock = args.lockstep or (3.0 if args.quick else 10.0)
     executors = [e.strip() for e in args.executors.split(",") if e.strip()]
+    layouts = [x.strip() for x in args.layouts.split(",") if x.strip()]
+    if not layouts or set(layouts) - {"separate", "composed"}:
+        ap.error("--layouts: a comma list of separate, composed")
+    comps = tuple(x == "composed" for x in layouts)
     only = {s.strip() for s in args.only.split(",") if s.strip()} or {"rt100", "rt500", "lockstep", "nops"}
     if args.no_nops:
         only.discard("nops")
@@ -548,7 +597,7 @@ def main():
     from arm_sim import ArmParams, make_target_sets
     targets = make_target_sets(ArmParams())["L"][list(TARGET_ROWS)]
     log_root = Path(tempfile.mkdtemp(prefix="bench_ros_loop_logs_"))
-    print(f"bench_ros_loop: {os.cpu_count()} cores, not pinned, ROS_DOMAIN_ID {DOMAIN}, DDS on loopback "
+    print(f"bench_ros_loop: {os.cpu_count()} cores, not pinned{' (but the pinned runs)' if args.pinned else ''}, ROS_DOMAIN_ID {DOMAIN}, DDS on loopback "
           f"(config/fastdds_loopback.xml), simulator recording {'on' if record else 'off'}, "
           f"node scheduling {args.priority}, "
           f"policy {POLICY.name}, targets L{list(TARGET_ROWS)}")
@@ -560,7 +609,7 @@ def main():
         if key not in only:
             continue
         for ex in executors:
-            for comp in ((False, True) if args.composed else (False,)):
+            for comp in comps:
                 name = f"{rate:.0f} Hz, {ex}" + (", composed" if comp else "")
                 o = run_loop(name, "realtime", "policy", ex, seconds, rate=rate, substeps=substeps,
                              record=record, log_root=log_root, targets=targets, priority=args.priority,
@@ -570,19 +619,18 @@ def main():
                 print(f"  done: {name} ({o.window:.0f} s)", flush=True)
     lock = []
     if "lockstep" in only:
-        variants = [("", True, None, False)]
-        if args.unobserved:
-            variants.append((", unobserved", False, None, False))
-        if args.composed:
-            variants += [(f", composed{s}", o, None, True) for s, o, _, _ in list(variants)]
+        base = [("", True)] + ([(", unobserved", False)] if args.unobserved else [])
+        variants = [((", composed" if comp else "") + s, o, None, comp, False) for comp in comps for s, o in base]
+        if args.pinned:
+            variants += [(f", pinned{s}", o, None, False, True) for s, o in base]
         for ex in executors:
-            for suffix, observe, extra, comp in variants + (
-                    [(", async", True, {PUBLICATION_ENV: "ASYNCHRONOUS"}, False)]
+            for suffix, observe, extra, comp, pin in variants + (
+                    [(", async", True, {PUBLICATION_ENV: "ASYNCHRONOUS"}, False, False)]
                     if args.async_baseline and ex == "events" else []):
                 name = f"policy, {ex}{suffix}"
                 lock.append(run_loop(name, "lockstep", "policy", ex, dlock, record=record, log_root=log_root,
                                      targets=targets, priority=args.priority, observe=observe, extra_env=extra,
-                                     composed=comp))
+                                     composed=comp, pinned=pin))
                 print(f"  done: lockstep {name}", flush=True)
     if "nops" in only:
         A = make_target_sets(ArmParams())["A"][None, :]
@@ -641,12 +689,14 @@ def main():
         ok = p99 <= 1000 and o.missed == 0 and o.window >= 60
         print(f"  100 Hz ({o.name}): p99 jitter {p99:.0f} us, {o.missed} missed deadlines in {o.window:.1f} s "
               f"of back-to-back episodes ({o.in_episode:.1f} s inside them) -> {'met' if ok else 'NOT met'}"
-              f"{'' if o.window >= 60 else ' (run under a minute)'}")
+              f"{'' if o.window >= 60 else ' (run under a minute)'}"
+              f"{'' if 'composed' in o.name else '  [the layout bringup runs in realtime]'}")
     for o in lock:
         if o.name.startswith("policy") and o.steps:
             r = o.steps / o.window
             print(f"  lockstep >= 1,000 steps/s ({o.name}): {r:,.0f} steps/s over the window, "
-                  f"{o.steps / o.in_episode:,.0f} inside episodes -> {'met' if r >= 1000 else 'NOT met'}")
+                  f"{o.steps / o.in_episode:,.0f} inside episodes -> {'met' if r >= 1000 else 'NOT met'}"
+                  f"{'  [the layout bringup runs in lockstep]' if 'composed' in o.name else ''}")
     print(f"load after: {loadavg()}; node logs in {log_root}")
 
 

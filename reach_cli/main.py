@@ -18,7 +18,7 @@ COMMANDS = {
     "train": ("cmd_train", "XCSF policy from demonstration bags: train --bags B --out policies/pi0.npz"),
     "evaluate": ("cmd_evaluate", "episodes of a controller on targets: evaluate --controller policy:F|nops"),
     "tune": ("cmd_tune", "cross-entropy policy search: tune --method lceps|gceps|lceps-active ..."),
-    "bringup": ("cmd_bringup", "the live system: the four nodes as child processes"),
+    "bringup": ("cmd_bringup", "the live system: its four nodes as child processes (lockstep: simulator + policy in one)"),
     "goal": ("cmd_goal", "send a target to the live system and print the episode: goal X Y"),
     "monitor": ("cmd_monitor", "live view of episodes and policy versions"),
     "play": ("cmd_play", "replay a bag's messages onto their topics: play BAG [--rate R]"),

@@ -1,4 +1,4 @@
-"""arm_sim.compose: several nodes in one process (ros2 run adaptive_reach compose ...; bringup --compose)."""
+"""arm_sim.compose: several nodes in one process (ros2 run adaptive_reach compose ...; bringup, by default)."""
 
 import os
 
@@ -33,8 +33,46 @@ def test_compose_command_routes_each_parameter_to_its_node():
 
 @needs_ros
 @pytest.mark.ros
+def test_bringup_composes_the_lockstep_loop_and_separates_the_realtime_one(monkeypatch):
+    """`adaptive-reach bringup`'s layout: the simulator and the policy node in one process in lockstep,
+    in two in realtime; --compose / --separate choose it whatever the mode (start_system's process
+    list is checked with NodeProcess stubbed: the processes themselves are tested below and in
+    test_live)."""
+    import argparse
+    from reach_cli import cmd_bringup, processes
+    started = []
+
+    class Fake:
+        def __init__(self, name, params=None, env=None, log_dir=None, composed=None):
+            self.name, self.pid = name, 0
+            started.append(name)
+
+    class Stop(Exception):
+        pass
+
+    monkeypatch.setattr(processes, "NodeProcess", Fake)
+    monkeypatch.setattr(cmd_bringup.signal, "signal", lambda *a: None)
+    monkeypatch.setattr(cmd_bringup.time, "sleep", lambda s: (_ for _ in ()).throw(Stop()))
+    Fake.alive = lambda self: True
+    Fake.stop = lambda self: 0
+    composed = ["arm_sim+xcsf_policy", "nops_planner", "ceps_tuner"]
+    separate = ["arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner"]
+    for argv, want in (([], separate), (["--mode", "lockstep"], composed), (["--compose"], composed),
+                       (["--mode", "lockstep", "--separate"], separate)):
+        p = argparse.ArgumentParser()
+        cmd_bringup.add_arguments(p)
+        started.clear()
+        with pytest.raises(Stop):
+            cmd_bringup.run(p.parse_args(argv))
+        assert started == want, argv
+    p = argparse.ArgumentParser()
+    cmd_bringup.add_arguments(p)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--compose", "--separate"])
+
+
 def test_bringup_compose_reaches_as_in_process_with_each_node_s_parameters(tmp_path):
-    """bringup --compose: the simulator and the policy node in one process, the planner in its own.
+    """bringup (its default): the simulator and the policy node in one process, the planner in its own.
     A Reach goal to an L target is reached with the in-process J; the bag lands in the simulator's
     bag_dir (its parameter) and records the policy file's version (the policy node's parameter)."""
     import rclpy

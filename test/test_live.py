@@ -47,7 +47,8 @@ def test_bringup_goal_and_sigkill_of_the_simulator(tmp_path):
     from reach_cli.processes import loopback_env
     env = loopback_env(domain=150 + os.getpid() % 50)
     nodes = start_system("lockstep", str(ROOT / "policies" / "pi0.npz"), str(tmp_path / "bags" / "live"),
-                         tuner=False, env=env)
+                         tuner=False, env=env, compose=False)     # bringup --separate: the kill spares the rest
+    assert [n.name for n in nodes] == ["arm_sim", "nops_planner", "xcsf_policy"]
     try:
         goal = subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "0.2", "0.5", "--controller",
                                "nops", "--timeout", "120"], env=env, capture_output=True, text=True, timeout=180,
@@ -112,7 +113,9 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
     env = loopback_env(domain=100 + os.getpid() % 50)
     bag_dir = tmp_path / "bags" / "live"
     nodes = start_system("lockstep", str(ROOT / "policies" / "pi_dagger.npz"), str(bag_dir), env=env,
-                         tuner_params={"iterations": 8})
+                         tuner_params={"iterations": 8})      # bringup's default: sim + policy composed
+    assert [n.name for n in nodes] == ["arm_sim+xcsf_policy", "nops_planner", "ceps_tuner"]
+    policy_node, tuner = nodes[0], nodes[2]
 
     def wait_for_log(node, mark, timeout=240):
         end = time.monotonic() + timeout
@@ -122,7 +125,7 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
         return mark in node.log()
 
     try:
-        assert wait_for_log(nodes[3], "ceps_tuner ready", 60)
+        assert wait_for_log(tuner, "ceps_tuner ready", 60)
         ctl, _, _ = _goal(env, "0.2", "0.5")                 # Reach actions: results are certain
         assert ctl == "policy"
         ctl, v0, j_before = _goal(env, "-0.3", "0.5")
@@ -133,13 +136,13 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
                                "--timeout", "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
         assert sent.returncode == 0, sent.stderr + sent.stdout
         assert "warning" not in sent.stderr, sent.stderr
-        assert wait_for_log(nodes[3], "queued for adaptation", 15), (sent.stdout, nodes[3].log()[-2000:])
+        assert wait_for_log(tuner, "queued for adaptation", 15), (sent.stdout, tuner.log()[-2000:])
         time.sleep(1.0)
-        assert nodes[3].log().count("queued for adaptation") == 1     # /goal and its relay: queued once
-        assert wait_for_log(nodes[3], "adapt (-0.300, 0.500)"), nodes[3].log()[-2000:]
-        log = nodes[3].log().split("adapt (-0.300, 0.500)")[-1]
+        assert tuner.log().count("queued for adaptation") == 1     # /goal and its relay: queued once
+        assert wait_for_log(tuner, "adapt (-0.300, 0.500)"), tuner.log()[-2000:]
+        log = tuner.log().split("adapt (-0.300, 0.500)")[-1]
         assert "accepted as version" in log, log
-        assert wait_for_log(nodes[2], "staged", 20)         # the policy node took the PolicyParameters
+        assert wait_for_log(policy_node, "staged", 20)         # the policy node took the PolicyParameters
         ctl, v1, j_after = _goal(env, "-0.3", "0.5")
         assert v1 > v0 and j_after < j_before, (v0, j_before, v1, j_after)
         newest = sorted(p for p in bag_dir.glob("sim_*") if p.is_dir())[-1]

@@ -241,3 +241,66 @@ def test_reach_feedback_comes_one_period_into_the_episode_then_once_a_period(ros
         assert sent[0][1] == pytest.approx(0.1) and sent[0][2] == pytest.approx(4 * ArmParams().dt_control)
     finally:
         node.destroy_node()
+
+
+def test_a_lost_reset_reply_is_asked_for_again(ros_context, monkeypatch):
+    """rmw_fastrtps may drop the simulator's /arm/reset reply to a client it has not matched yet: the
+    ReachServer sends the reset again after RESET_REPLY_TIMEOUT (that episode is pre-empted by the new
+    one), ignores a late reply to the first request, and ends the goal after RESET_ATTEMPTS."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.task import Future
+    from adaptive_reach.msg import ArmState
+    from adaptive_reach.srv import ResetArm
+    from arm_sim import reach_server
+    monkeypatch.setattr(reach_server, "RESET_REPLY_TIMEOUT", 0.1)
+    node = ros_context.create_node("reset_retry_test")
+
+    class Client:
+        def __init__(self, answer_from):
+            self.requests, self.removed, self.answer_from = [], [], answer_from
+
+        def service_is_ready(self):
+            return True
+
+        def call_async(self, req):
+            fut = Future()
+            self.requests.append(fut)
+            if len(self.requests) >= self.answer_from:
+                resp = ResetArm.Response(success=True, episode_id=7 + len(self.requests), state=ArmState())
+                resp.state.episode_id, resp.state.step = resp.episode_id, 0
+                fut.set_result(resp)
+            return fut
+
+        def remove_pending_request(self, fut):
+            self.removed.append(fut)
+
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        server = reach_server.ReachServer(node, ArmParams(), "policy", start=lambda t: None,
+                                          command=lambda s: np.full(6, 0.25), action=False, goal_topic=False)
+        sent = []
+        server.command_pub.publish = sent.append
+        server.reset_cli = client = Client(answer_from=2)     # the first reply is lost
+        done = server.start_episode(np.array([0.0, 0.4]))
+        end = time.monotonic() + 5.0
+        while not sent and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert len(client.requests) == 2 and client.removed == [client.requests[0]]
+        assert server.active is not None and server.active.episode_id == 9 and len(sent) == 1
+        # The first request's reply arriving late changes nothing.
+        first = ResetArm.Response(success=True, episode_id=8, state=ArmState())
+        server._on_reset(server.active, type("F", (), {"result": lambda self: first})(), 1)
+        assert server.active.episode_id == 9 and len(sent) == 1 and not done.done()
+        # No reply at all: the goal ends after RESET_ATTEMPTS requests, with a reason.
+        server.active = None
+        server.reset_cli = client = Client(answer_from=99)
+        done = server.start_episode(np.array([0.0, 0.4]))
+        end = time.monotonic() + 5.0
+        while not done.done() and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert done.done() and done.result()[0] is None and "no /arm/reset reply" in done.result()[1]
+        assert len(client.requests) == reach_server.RESET_ATTEMPTS and server.active is None
+    finally:
+        ex.shutdown(timeout_sec=5)
+        node.destroy_node()
