@@ -175,7 +175,8 @@ class XCSFPolicy:
 
     def command(self, q, qd, target) -> np.ndarray:
         """One command (6,) from q (2,), qd (2,), target (2,) (the node's per-step call)."""
-        (q1, q2), (w1, w2), (tx, ty) = (np.asarray(v, dtype=float).reshape(2).tolist() for v in (q, qd, target))
+        (q1, q2), (w1, w2), (tx, ty) = (np.asarray(v, dtype=float).reshape(2).tolist()
+                                        for v in (q, qd, target))
         x = self.features.single(q1, q2, w1, w2, tx, ty)
         if not all(map(math.isfinite, x)):
             raise ValueError("X must be finite")       # XCSF.predict's own check
