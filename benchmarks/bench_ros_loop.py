@@ -550,6 +550,13 @@ def lockstep_rows(outs):
     return rows
 
 
+def _is_bringup(name: str, composed: bool) -> bool:
+    """A run of the configuration `adaptive-reach bringup` starts: the nodes' default executor, not
+    pinned, and its layout for the mode (composed in lockstep, separate in realtime)."""
+    fields = name.split(", ")
+    return fields[1] == "events" and "pinned" not in fields and ("composed" in fields) == composed
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short smoke run (a few seconds per scenario)")
@@ -690,13 +697,13 @@ def main():
         print(f"  100 Hz ({o.name}): p99 jitter {p99:.0f} us, {o.missed} missed deadlines in {o.window:.1f} s "
               f"of back-to-back episodes ({o.in_episode:.1f} s inside them) -> {'met' if ok else 'NOT met'}"
               f"{'' if o.window >= 60 else ' (run under a minute)'}"
-              f"{'' if 'composed' in o.name else '  [the layout bringup runs in realtime]'}")
+              f"{'  [the layout bringup runs in realtime]' if _is_bringup(o.name, False) else ''}")
     for o in lock:
         if o.name.startswith("policy") and o.steps:
             r = o.steps / o.window
             print(f"  lockstep >= 1,000 steps/s ({o.name}): {r:,.0f} steps/s over the window, "
                   f"{o.steps / o.in_episode:,.0f} inside episodes -> {'met' if r >= 1000 else 'NOT met'}"
-                  f"{'  [the layout bringup runs in lockstep]' if 'composed' in o.name else ''}")
+                  f"{'  [the layout bringup runs in lockstep]' if _is_bringup(o.name, True) else ''}")
     print(f"load after: {loadavg()}; node logs in {log_root}")
 
 
