@@ -101,6 +101,7 @@ class ReachServer:
         self._goal_outcomes: dict = {}
         self.last_state_episode = 0
         self.last_result_episode = -1
+        self._resets_pending = 0      # /arm/reset requests of this server whose reply has not come
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
         # states in and commands out as raw CDR (arm_sim.cdr): the control loop's hot path
@@ -237,6 +238,7 @@ class ReachServer:
         req.controller = pending.controller
         req.policy_version = int(self._version())
         fut = self.reset_cli.call_async(req)
+        self._resets_pending += 1
         fut.add_done_callback(lambda f: self._on_reset(pending, f, attempt))
         timer = None
 
@@ -246,6 +248,9 @@ class ReachServer:
             if fut.done() or pending.reset_attempt != attempt or self.active is not pending:
                 return
             self.reset_cli.remove_pending_request(fut)
+            self._resets_pending -= 1
+            if pending.episode_id >= 0:
+                return      # the episode runs (started from its first state): only the reply was lost
             if attempt < RESET_ATTEMPTS:
                 self.node.get_logger().warning(f"no /arm/reset reply in {RESET_REPLY_TIMEOUT:g} s: "
                                                f"sending it again ({attempt + 1} of {RESET_ATTEMPTS})")
@@ -256,6 +261,7 @@ class ReachServer:
         timer = self.node.create_timer(RESET_REPLY_TIMEOUT, no_reply)
 
     def _on_reset(self, pending: _Active, fut, attempt: int = 0) -> None:
+        self._resets_pending = max(0, self._resets_pending - 1)
         if attempt and attempt != pending.reset_attempt:
             return          # the reply to a request sent again since: the newer one's reply counts
         try:
@@ -270,8 +276,12 @@ class ReachServer:
             return _finish(pending, None, f"reset refused: {why}")
         if self.active is not pending:
             return _finish(pending, None, "preempted by a newer goal")
+        if pending.episode_id >= 0 and pending.episode_id != int(resp.episode_id):
+            self.node.get_logger().warning(f"episode {pending.episode_id} was taken for this goal's, the "
+                                           f"reset's reply says {resp.episode_id}: following the reply")
+            pending.last_step = -1
         pending.episode_id = int(resp.episode_id)
-        self._send(convert.state_arrays(resp.state))
+        self._send(convert.state_arrays(resp.state))     # nothing new if its first state was answered
 
     def state_callback(self, data: bytes):
         try:
@@ -279,8 +289,15 @@ class ReachServer:
         except cdr.CdrError as exc:
             self.node.get_logger().error(f"malformed /arm/state ignored: {exc}", throttle_duration_sec=1.0)
             return
-        self.last_state_episode = state["episode_id"]
+        previous, self.last_state_episode = self.last_state_episode, state["episode_id"]
         act = self.active
+        if act is not None and act.episode_id < 0 and state["step"] == 0 and act.reset_attempt \
+                and self._resets_pending == 1 and state["episode_id"] not in (0, previous) \
+                and np.array_equal(state["target"], act.target):
+            # The first state of the episode our one reset in flight started (the simulator publishes
+            # it before its reply, which then takes another round trip through this node's executor):
+            # answer it now.  The reply confirms the episode id (_on_reset).
+            act.episode_id = int(state["episode_id"])
         if act is None or act.episode_id < 0 or state["episode_id"] != act.episode_id:
             return
         step = state["step"]

@@ -304,3 +304,65 @@ def test_a_lost_reset_reply_is_asked_for_again(ros_context, monkeypatch):
     finally:
         ex.shutdown(timeout_sec=5)
         node.destroy_node()
+
+
+def test_an_episode_starts_from_its_first_state_before_the_reset_reply(ros_context, monkeypatch):
+    """The simulator publishes an episode's step-0 state before its /arm/reset reply: with one reset
+    in flight, a step-0 state of a new episode at the goal's target is answered at once (no round
+    trip through the reply); a lost reply is then not sent again; a reply naming another episode
+    wins, and a state at another target is not taken."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.task import Future
+    from arm_sim import cdr, reach_server
+    monkeypatch.setattr(reach_server, "RESET_REPLY_TIMEOUT", 0.1)
+    node = ros_context.create_node("first_state_test")
+
+    class Client:                       # never replies unless told
+        def __init__(self):
+            self.requests, self.removed = [], []
+
+        def service_is_ready(self):
+            return True
+
+        def call_async(self, req):
+            self.requests.append(Future())
+            return self.requests[-1]
+
+        def remove_pending_request(self, fut):
+            self.removed.append(fut)
+
+    def state(episode, step, target):
+        return cdr.encode_arm_state(1, np.zeros(2), np.zeros(2), np.zeros(6), np.array([0.0, 0.3]),
+                                    np.zeros(2), np.asarray(target, dtype=float), episode, step, False)
+
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        server = reach_server.ReachServer(node, ArmParams(), "policy", start=lambda t: None,
+                                          command=lambda s: np.full(6, 0.25), action=False, goal_topic=False)
+        sent = []
+        server.command_pub.publish = lambda data: sent.append(cdr.decode_muscle_command(data))
+        server.reset_cli = client = Client()
+        target = np.array([0.05, 0.42])
+        done = server.start_episode(target)
+        server.state_callback(state(4, 0, [0.1, 0.4]))          # another target: not ours
+        assert not sent and server.active.episode_id < 0
+        server.state_callback(state(5, 0, target))
+        assert server.active.episode_id == 5 and [(c.episode_id, c.step) for c in sent] == [(5, 0)]
+        server.state_callback(state(5, 1, target))
+        assert [(c.episode_id, c.step) for c in sent][-1] == (5, 1)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert len(client.requests) == 1 and client.removed == client.requests    # not sent again
+        assert not done.done() and server.active.episode_id == 5
+        # A reply that names another episode is followed (its first state answered again).
+        from adaptive_reach.msg import ArmState
+        from adaptive_reach.srv import ResetArm
+        resp = ResetArm.Response(success=True, episode_id=6, state=ArmState())
+        resp.state.episode_id = 6
+        server._on_reset(server.active, type("F", (), {"result": lambda self: resp})(), 1)
+        assert server.active.episode_id == 6 and [(c.episode_id, c.step) for c in sent][-1] == (6, 0)
+    finally:
+        ex.shutdown(timeout_sec=5)
+        node.destroy_node()
