@@ -243,45 +243,59 @@ def test_reach_feedback_comes_one_period_into_the_episode_then_once_a_period(ros
         node.destroy_node()
 
 
+class _ResetClient:
+    """A stand-in for ReachServer.reset_cli: replies (success, episode 7 + its request number, a
+    step-0 ArmState) from request number answer_from on; earlier requests never get a reply."""
+
+    def __init__(self, answer_from: int = 10 ** 9):
+        self.requests, self.removed, self.answer_from = [], [], answer_from
+
+    def service_is_ready(self):
+        return True
+
+    def call_async(self, req):
+        from rclpy.task import Future
+        from adaptive_reach.msg import ArmState
+        from adaptive_reach.srv import ResetArm
+        fut = Future()
+        self.requests.append(fut)
+        if len(self.requests) >= self.answer_from:
+            resp = ResetArm.Response(success=True, episode_id=7 + len(self.requests), state=ArmState())
+            resp.state.episode_id, resp.state.step = resp.episode_id, 0
+            fut.set_result(resp)
+        return fut
+
+    def remove_pending_request(self, fut):
+        self.removed.append(fut)
+
+
+def _bare_reach_server(node, client):
+    """A ReachServer on node (no action, no /goal) whose reset client is client and whose published
+    commands are collected, decoded, in the returned list."""
+    from arm_sim import cdr, reach_server
+    server = reach_server.ReachServer(node, ArmParams(), "policy", start=lambda t: None,
+                                      command=lambda s: np.full(6, 0.25), action=False, goal_topic=False)
+    sent = []
+    server.command_pub.publish = lambda data: sent.append(cdr.decode_muscle_command(data))
+    server.reset_cli = client
+    return server, sent
+
+
 def test_a_lost_reset_reply_is_asked_for_again(ros_context, monkeypatch):
     """rmw_fastrtps may drop the simulator's /arm/reset reply to a client it has not matched yet: the
     ReachServer sends the reset again after RESET_REPLY_TIMEOUT (that episode is pre-empted by the new
     one), ignores a late reply to the first request, and ends the goal after RESET_ATTEMPTS."""
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.task import Future
     from adaptive_reach.msg import ArmState
     from adaptive_reach.srv import ResetArm
     from arm_sim import reach_server
     monkeypatch.setattr(reach_server, "RESET_REPLY_TIMEOUT", 0.1)
     node = ros_context.create_node("reset_retry_test")
-
-    class Client:
-        def __init__(self, answer_from):
-            self.requests, self.removed, self.answer_from = [], [], answer_from
-
-        def service_is_ready(self):
-            return True
-
-        def call_async(self, req):
-            fut = Future()
-            self.requests.append(fut)
-            if len(self.requests) >= self.answer_from:
-                resp = ResetArm.Response(success=True, episode_id=7 + len(self.requests), state=ArmState())
-                resp.state.episode_id, resp.state.step = resp.episode_id, 0
-                fut.set_result(resp)
-            return fut
-
-        def remove_pending_request(self, fut):
-            self.removed.append(fut)
-
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     try:
-        server = reach_server.ReachServer(node, ArmParams(), "policy", start=lambda t: None,
-                                          command=lambda s: np.full(6, 0.25), action=False, goal_topic=False)
-        sent = []
-        server.command_pub.publish = sent.append
-        server.reset_cli = client = Client(answer_from=2)     # the first reply is lost
+        client = _ResetClient(answer_from=2)                  # the first reply is lost
+        server, sent = _bare_reach_server(node, client)
         done = server.start_episode(np.array([0.0, 0.4]))
         end = time.monotonic() + 5.0
         while not sent and time.monotonic() < end:
@@ -294,7 +308,7 @@ def test_a_lost_reset_reply_is_asked_for_again(ros_context, monkeypatch):
         assert server.active.episode_id == 9 and len(sent) == 1 and not done.done()
         # No reply at all: the goal ends after RESET_ATTEMPTS requests, with a reason.
         server.active = None
-        server.reset_cli = client = Client(answer_from=99)
+        server.reset_cli = client = _ResetClient()            # no reply at all
         done = server.start_episode(np.array([0.0, 0.4]))
         end = time.monotonic() + 5.0
         while not done.done() and time.monotonic() < end:
@@ -312,24 +326,9 @@ def test_an_episode_starts_from_its_first_state_before_the_reset_reply(ros_conte
     trip through the reply); a lost reply is then not sent again; a reply naming another episode
     wins, and a state at another target is not taken."""
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.task import Future
     from arm_sim import cdr, reach_server
     monkeypatch.setattr(reach_server, "RESET_REPLY_TIMEOUT", 0.1)
     node = ros_context.create_node("first_state_test")
-
-    class Client:                       # never replies unless told
-        def __init__(self):
-            self.requests, self.removed = [], []
-
-        def service_is_ready(self):
-            return True
-
-        def call_async(self, req):
-            self.requests.append(Future())
-            return self.requests[-1]
-
-        def remove_pending_request(self, fut):
-            self.removed.append(fut)
 
     def state(episode, step, target):
         return cdr.encode_arm_state(1, np.zeros(2), np.zeros(2), np.zeros(6), np.array([0.0, 0.3]),
@@ -338,11 +337,8 @@ def test_an_episode_starts_from_its_first_state_before_the_reset_reply(ros_conte
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     try:
-        server = reach_server.ReachServer(node, ArmParams(), "policy", start=lambda t: None,
-                                          command=lambda s: np.full(6, 0.25), action=False, goal_topic=False)
-        sent = []
-        server.command_pub.publish = lambda data: sent.append(cdr.decode_muscle_command(data))
-        server.reset_cli = client = Client()
+        client = _ResetClient()                               # no reply unless given below
+        server, sent = _bare_reach_server(node, client)
         target = np.array([0.05, 0.42])
         done = server.start_episode(target)
         server.state_callback(state(4, 0, [0.1, 0.4]))          # another target: not ours
