@@ -245,12 +245,12 @@ class ReachServer:
         def no_reply():
             timer.cancel()
             self.node.destroy_timer(timer)
-            if fut.done() or pending.reset_attempt != attempt or self.active is not pending:
+            if fut.done():
                 return
-            self.reset_cli.remove_pending_request(fut)
+            self.reset_cli.remove_pending_request(fut)      # a reply still to come is dropped
             self._resets_pending -= 1
-            if pending.episode_id >= 0:
-                return      # the episode runs (started from its first state): only the reply was lost
+            if pending.reset_attempt != attempt or self.active is not pending or pending.episode_id >= 0:
+                return      # sent again already, pre-empted, or running (started from its first state)
             if attempt < RESET_ATTEMPTS:
                 self.node.get_logger().warning(f"no /arm/reset reply in {RESET_REPLY_TIMEOUT:g} s: "
                                                f"sending it again ({attempt + 1} of {RESET_ATTEMPTS})")

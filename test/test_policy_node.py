@@ -362,3 +362,34 @@ def test_an_episode_starts_from_its_first_state_before_the_reset_reply(ros_conte
     finally:
         ex.shutdown(timeout_sec=5)
         node.destroy_node()
+
+
+def test_a_pre_empted_goal_s_lost_reset_reply_is_dropped(ros_context, monkeypatch):
+    """A goal pre-empted while its reset's reply is lost: the request is dropped after
+    RESET_REPLY_TIMEOUT and not sent again, and the next goal's episode starts from its first state
+    (only its own reset is in flight)."""
+    from rclpy.executors import SingleThreadedExecutor
+    from arm_sim import cdr, reach_server
+    monkeypatch.setattr(reach_server, "RESET_REPLY_TIMEOUT", 0.1)
+    node = ros_context.create_node("preempted_reset_test")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        client = _ResetClient()
+        server, sent = _bare_reach_server(node, client)
+        first = server.start_episode(np.array([0.0, 0.4]))
+        second = server.start_episode(np.array([0.05, 0.42]))
+        assert first.done() and "preempted" in first.result()[1]
+        end = time.monotonic() + 5.0
+        while len(client.requests) < 3 and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.02)
+        # Both requests dropped; only the running goal's was sent again (it had no reply either).
+        assert client.removed == client.requests[:2] and len(client.requests) == 3
+        data = cdr.encode_arm_state(1, np.zeros(2), np.zeros(2), np.zeros(6), np.array([0.0, 0.3]),
+                                    np.zeros(2), np.array([0.05, 0.42]), 12, 0, False)
+        server.state_callback(data)
+        assert server.active.episode_id == 12 and [(c.episode_id, c.step) for c in sent] == [(12, 0)]
+        assert not second.done()
+    finally:
+        ex.shutdown(timeout_sec=5)
+        node.destroy_node()
