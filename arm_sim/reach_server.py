@@ -69,7 +69,8 @@ class _Active:
     start: Optional[Callable] = None
     last_feedback: float = -math.inf
     timed_out: bool = False      #: ended by the goal's time_limit
-    reset_attempt: int = 0       #: /arm/reset requests sent for this episode (a reply counts for the last)
+    reset_attempt: int = 0       #: /arm/reset requests sent for this episode
+    reset_future: object = None  #: the last one's Future: only its reply counts
 
 
 class ReachServer:
@@ -101,7 +102,7 @@ class ReachServer:
         self._goal_outcomes: dict = {}
         self.last_state_episode = 0
         self.last_result_episode = -1
-        self._resets_pending = 0      # /arm/reset requests of this server whose reply has not come
+        self._resets_in_flight: set = set()     # Futures of /arm/reset requests still waiting for a reply
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
         # states in and commands out as raw CDR (arm_sim.cdr): the control loop's hot path
@@ -218,51 +219,41 @@ class ReachServer:
         if time.monotonic() >= deadline:
             self.active = None
             return _finish(pending, None, "the arm_sim node is not running (/arm/reset unavailable)")
-        timer = None
-
-        def retry():
-            timer.cancel()
-            self.node.destroy_timer(timer)
-            self._when_simulator_ready(pending, deadline)
-
-        timer = self.node.create_timer(0.05, retry)
+        _after(self.node, 0.05, lambda: self._when_simulator_ready(pending, deadline))
 
     def _reset(self, pending: _Active) -> None:
         if pending.reset_attempt == 0:
             pending.start(pending.target)
         pending.reset_attempt += 1
-        attempt = pending.reset_attempt
         req = ResetArm.Request()
         req.use_default_start = True
         req.target = convert.point(pending.target)
         req.controller = pending.controller
         req.policy_version = int(self._version())
-        fut = self.reset_cli.call_async(req)
-        self._resets_pending += 1
-        fut.add_done_callback(lambda f: self._on_reset(pending, f, attempt))
-        timer = None
+        fut = pending.reset_future = self.reset_cli.call_async(req)
+        self._resets_in_flight.add(fut)
+        fut.add_done_callback(lambda f: self._on_reset(pending, f))
+        _after(self.node, RESET_REPLY_TIMEOUT, lambda: self._no_reset_reply(pending, fut))
 
-        def no_reply():
-            timer.cancel()
-            self.node.destroy_timer(timer)
-            if fut.done():
-                return
-            self.reset_cli.remove_pending_request(fut)      # a reply still to come is dropped
-            self._resets_pending -= 1
-            if pending.reset_attempt != attempt or self.active is not pending or pending.episode_id >= 0:
-                return      # sent again already, pre-empted, or running (started from its first state)
-            if attempt < RESET_ATTEMPTS:
-                self.node.get_logger().warning(f"no /arm/reset reply in {RESET_REPLY_TIMEOUT:g} s: "
-                                               f"sending it again ({attempt + 1} of {RESET_ATTEMPTS})")
-                return self._reset(pending)
-            self.active = None
-            _finish(pending, None, f"no /arm/reset reply to {RESET_ATTEMPTS} requests")
+    def _no_reset_reply(self, pending: _Active, fut) -> None:
+        """RESET_REPLY_TIMEOUT after a reset request: if no reply came, drop the request and, for the
+        running goal's episode not yet started, send it again (RESET_ATTEMPTS in all)."""
+        if fut.done():
+            return
+        self.reset_cli.remove_pending_request(fut)      # a reply still to come is dropped
+        self._resets_in_flight.discard(fut)
+        if fut is not pending.reset_future or self.active is not pending or pending.episode_id >= 0:
+            return          # sent again already, pre-empted, or running (started from its first state)
+        if pending.reset_attempt < RESET_ATTEMPTS:
+            self.node.get_logger().warning(f"no /arm/reset reply in {RESET_REPLY_TIMEOUT:g} s: sending it "
+                                           f"again ({pending.reset_attempt + 1} of {RESET_ATTEMPTS})")
+            return self._reset(pending)
+        self.active = None
+        _finish(pending, None, f"no /arm/reset reply to {RESET_ATTEMPTS} requests")
 
-        timer = self.node.create_timer(RESET_REPLY_TIMEOUT, no_reply)
-
-    def _on_reset(self, pending: _Active, fut, attempt: int = 0) -> None:
-        self._resets_pending = max(0, self._resets_pending - 1)
-        if attempt and attempt != pending.reset_attempt:
+    def _on_reset(self, pending: _Active, fut) -> None:
+        self._resets_in_flight.discard(fut)
+        if fut is not pending.reset_future:
             return          # the reply to a request sent again since: the newer one's reply counts
         try:
             resp = fut.result()
@@ -291,8 +282,8 @@ class ReachServer:
             return
         previous, self.last_state_episode = self.last_state_episode, state["episode_id"]
         act = self.active
-        if act is not None and act.episode_id < 0 and state["step"] == 0 and act.reset_attempt \
-                and self._resets_pending == 1 and state["episode_id"] not in (0, previous) \
+        if act is not None and act.episode_id < 0 and state["step"] == 0 \
+                and self._resets_in_flight == {act.reset_future} and state["episode_id"] not in (0, previous) \
                 and np.array_equal(state["target"], act.target):
             # The first state of the episode our one reset in flight started (the simulator publishes
             # it before its reply, which then takes another round trip through this node's executor):
@@ -353,6 +344,18 @@ class ReachServer:
 def _finish(pending: _Active, result_msg, message: str) -> None:
     if not pending.done.done():
         pending.done.set_result((result_msg, message))
+
+
+def _after(node, seconds: float, fn: Callable[[], None]) -> None:
+    """Call fn once, seconds from now, from node's executor (a one-shot timer, destroyed when it fires)."""
+    timer = None
+
+    def fire():
+        timer.cancel()
+        node.destroy_timer(timer)
+        fn()
+
+    timer = node.create_timer(seconds, fire)
 
 
 async def sleep_async(node, seconds: float):

@@ -58,7 +58,9 @@ def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=N
     bag_dir = str(Path(bag_dir).resolve())
     log_dir = log_dir or Path(bag_dir) / "logs"
     sim, pol = {"mode": mode, "bag_dir": bag_dir}, {"policy_file": policy}
-    if compose if compose is not None else default_compose(mode):
+    if compose is None:
+        compose = default_compose(mode)
+    if compose:
         nodes = [NodeProcess("arm_sim+xcsf_policy", env=env, log_dir=log_dir,
                              composed={"arm_sim": sim, "xcsf_policy": pol}),
                  NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir)]

@@ -304,7 +304,7 @@ def test_a_lost_reset_reply_is_asked_for_again(ros_context, monkeypatch):
         assert server.active is not None and server.active.episode_id == 9 and len(sent) == 1
         # The first request's reply arriving late changes nothing.
         first = ResetArm.Response(success=True, episode_id=8, state=ArmState())
-        server._on_reset(server.active, type("F", (), {"result": lambda self: first})(), 1)
+        client.requests[0].set_result(first)
         assert server.active.episode_id == 9 and len(sent) == 1 and not done.done()
         # No reply at all: the goal ends after RESET_ATTEMPTS requests, with a reason.
         server.active = None
@@ -357,7 +357,7 @@ def test_an_episode_starts_from_its_first_state_before_the_reset_reply(ros_conte
         from adaptive_reach.srv import ResetArm
         resp = ResetArm.Response(success=True, episode_id=6, state=ArmState())
         resp.state.episode_id = 6
-        server._on_reset(server.active, type("F", (), {"result": lambda self: resp})(), 1)
+        client.requests[0].set_result(resp)                   # the reply came after all
         assert server.active.episode_id == 6 and [(c.episode_id, c.step) for c in sent][-1] == (6, 0)
     finally:
         ex.shutdown(timeout_sec=5)
