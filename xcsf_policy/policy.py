@@ -43,6 +43,52 @@ class PolicyFileError(ValueError):
     """A policy file that cannot be used: missing, corrupt, foreign or from a newer version."""
 
 
+#: A policy file's arrays are read only up to this many bytes each (the largest shipped policy's
+#: population is ~3 MB): a damaged size field cannot make the reader allocate more.
+MAX_POLICY_ARRAY_BYTES = 1 << 28
+
+
+def read_policy_arrays(path: str | os.PathLike) -> dict:
+    """The arrays of an .npz policy file, every one checked before it is read: a zip archive, members
+    that are .npy arrays of plain (non-object) dtypes whose declared size fits in what the member
+    holds.  PolicyFileError with the reason otherwise (never a pickle, never an unbounded read)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(4) != b"PK\x03\x04":
+                raise PolicyFileError(f"{path}: not a readable policy file (not an .npz archive)")
+        out = {}
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                if info.file_size > MAX_POLICY_ARRAY_BYTES:
+                    raise PolicyFileError(f"{path}: member {name!r} declares {info.file_size} bytes")
+                with zf.open(info) as member:
+                    major, minor = np.lib.format.read_magic(member)
+                    if (major, minor) == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+                    elif (major, minor) == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+                    else:
+                        raise PolicyFileError(f"{path}: member {name!r}: .npy version {major}.{minor}")
+                    header = member.tell()
+                if dtype.hasobject:
+                    raise PolicyFileError(f"{path}: member {name!r} holds Python objects (refused: a "
+                                          f"policy file holds numbers and text only)")
+                n = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                if n != info.file_size - header:
+                    raise PolicyFileError(f"{path}: member {name!r} declares {n} bytes of data, holds "
+                                          f"{info.file_size - header}")
+                with zf.open(info) as member:
+                    out[name] = np.lib.format.read_array(member, allow_pickle=False)
+        return out
+    except PolicyFileError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - zipfile, zlib, numpy's header parser: a damaged file
+        raise PolicyFileError(f"{path}: not a readable policy file ({type(exc).__name__}: "
+                              f"{str(exc)[:200]})") from None
+
+
 def _field(default, description, unit="", low=None, high=None, choices=None):
     return field(default=default, metadata={"description": description, "unit": unit, "low": low,
                                             "high": high, "choices": choices})
@@ -325,23 +371,20 @@ class XCSFPolicy:
         path = Path(path)
         if not path.is_file():
             raise PolicyFileError(f"{path}: no such policy file")
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
-            raise PolicyFileError(f"{path}: not a readable policy file ({type(exc).__name__}: {exc})") from None
-        return cls.from_arrays(arrays, str(path), rng)
+        return cls.from_arrays(read_policy_arrays(path), str(path), rng)
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, Any], where: str = "policy",
                     rng: Optional[np.random.Generator] = None) -> "XCSFPolicy":
         fmt = str(arrays.get("format", ""))
         if fmt != POLICY_FORMAT:
-            raise PolicyFileError(f"{where}: not an adaptive_reach policy (format {fmt!r})")
+            raise PolicyFileError(f"{where}: not an adaptive_reach policy (format {fmt[:80]!r})")
         try:
             version = int(arrays["format_version"])
             meta = json.loads(str(arrays["meta"]))
-        except (KeyError, ValueError, TypeError) as exc:
+            if not isinstance(meta, dict):
+                raise TypeError("meta is not a JSON object")
+        except (KeyError, ValueError, TypeError, OverflowError) as exc:
             raise PolicyFileError(f"{where}: damaged header ({exc})") from None
         if version > POLICY_FORMAT_VERSION:
             raise PolicyFileError(f"{where}: policy format version {version} is newer than this software "
@@ -350,10 +393,15 @@ class XCSFPolicy:
             params = ArmParams.from_dict(meta["params"])
             settings = PolicySettings.from_dict(meta["settings"])
             model = XCSF.from_dict({k[5:]: v for k, v in arrays.items() if k.startswith("xcsf.")}, rng)
-        except (KeyError, ValueError, TypeError) as exc:
-            raise PolicyFileError(f"{where}: invalid policy contents ({exc})") from None
-        return cls(model, params, settings, version=int(meta.get("version", 0)),
-                   provenance=meta.get("provenance", {}))
+            policy = cls(model, params, settings, version=int(meta.get("version", 0)),
+                         provenance=meta.get("provenance", {}))
+            theta = policy.get_param_vector()
+        except Exception as exc:  # noqa: BLE001 - whatever a damaged population raises is a refusal
+            raise PolicyFileError(f"{where}: invalid policy contents ({type(exc).__name__}: "
+                                  f"{str(exc)[:200]})") from None
+        if not np.all(np.isfinite(theta)):
+            raise PolicyFileError(f"{where}: invalid policy contents (weights hold NaN or inf)")
+        return policy
 
     def copy(self) -> "XCSFPolicy":
         return XCSFPolicy.from_arrays(self.to_arrays())
