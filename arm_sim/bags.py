@@ -22,8 +22,8 @@ import json
 import math
 import os
 import re
-import shutil
 import struct
+import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -210,6 +210,8 @@ class Episode:
     result: Optional[EpisodeSummary] = None
     info: dict = field(default_factory=dict)
     path: str = ""
+    #: why the recording is not whole (a damaged chunk dropped, states missing inside); "" if it is
+    damage: str = ""
 
     @property
     def steps(self) -> int:
@@ -242,6 +244,62 @@ def _definition(msgtype: str) -> tuple[str, str]:
 
 
 _MCAP_MESSAGE = struct.Struct("<BQHIQQ")     # opcode 0x05, record length, channel, sequence, log, publish time
+#: Where a Chunk record's uncompressed_crc field is, from the record's first byte: opcode (1), record
+#: length (8), message start and end times (8 + 8), uncompressed size (8).
+_CHUNK_CRC_AT = 33
+_CRC = struct.Struct("<I")
+#: The writers close a chunk once it holds 1 MiB; a chunk declaring more than this (uncompressed) is
+#: damaged, and is refused before anything is allocated for it.
+MAX_CHUNK_BYTES = 1 << 26
+
+
+def _chunk_crc_field(storage, start: int, crc: int) -> None:
+    """Write crc into the uncompressed_crc field of the chunk record written at `start` of storage's
+    file.  rosbags' MCAP writer leaves that field 0 ("no checksum"): nothing could then tell a damaged
+    chunk from a good one."""
+    bio = storage.bio
+    end = bio.tell()
+    bio.seek(start + _CHUNK_CRC_AT)
+    bio.write(_CRC.pack(crc))
+    bio.seek(end)
+
+
+def _close_chunk(storage) -> None:
+    """storage.close_chunk() (rosbags' McapWriter) with the chunk's CRC-32 written."""
+    crc = zlib.crc32(storage.chunk.bio.getvalue())
+    start = storage.bio.tell()
+    storage.close_chunk()
+    _chunk_crc_field(storage, start, crc)
+
+
+def _has_chunks(storage) -> bool:
+    return all(hasattr(storage, a) for a in ("chunk", "close_chunk", "bio", "chunks"))
+
+
+def _write_message(writer, fast: bool, conn, t_ns: int, data: bytes) -> None:
+    """One message through rosbags' Writer (or _write_mcap_message when fast), every chunk it closes
+    with its CRC."""
+    if fast:
+        return _write_mcap_message(writer, conn, t_ns, data)
+    st = getattr(writer, "storage", None)
+    if st is None or not _has_chunks(st) or st.chunk.bio.tell() + 31 + len(data) <= 2**20:
+        return writer.write(conn, t_ns, data)
+    # This message makes rosbags close the chunk after writing it: the chunk's bytes are what it holds
+    # now and this message's record.
+    crc = zlib.crc32(_MCAP_MESSAGE.pack(0x05, 22 + len(data), conn.id, 0, t_ns, t_ns) + bytes(data),
+                     zlib.crc32(st.chunk.bio.getvalue()))
+    n, start = len(st.chunks), st.bio.tell()
+    writer.write(conn, t_ns, data)
+    if len(st.chunks) > n:
+        _chunk_crc_field(st, start, crc)
+
+
+def _close_writer(writer) -> None:
+    """rosbags' Writer.close() with its last pending chunk closed (with its CRC) first."""
+    st = getattr(writer, "storage", None)
+    if st is not None and _has_chunks(st) and st.chunk.bio.tell():
+        _close_chunk(st)
+    writer.close()
 
 
 def _fast_mcap(writer) -> bool:
@@ -279,7 +337,7 @@ def _write_mcap_message(writer, conn, t_ns: int, data: bytes) -> None:
     bio.write(_MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, 0, t_ns, t_ns))
     bio.write(data)
     if bio.tell() > 2**20:
-        st.close_chunk()
+        _close_chunk(st)
     writer.counts[cid] += 1
     if t_ns < writer.min_timestamp:
         writer.min_timestamp = t_ns
@@ -338,10 +396,7 @@ class EpisodeBagWriter:
     def _write_bytes(self, topic: str, t_ns: int, data: bytes) -> None:
         """One message's CDR (states and commands: arm_sim.cdr, the same bytes as rosbags' serialiser
         in a tenth of the time; the rest through rosbags)."""
-        if self._fast:
-            _write_mcap_message(self._writer, self._conns[topic], int(t_ns), data)
-        else:
-            self._writer.write(self._conns[topic], int(t_ns), data)
+        _write_message(self._writer, self._fast, self._conns[topic], int(t_ns), data)
         self._since_flush += 1
         if self._since_flush >= self._flush_every:
             self.flush()
@@ -356,8 +411,8 @@ class EpisodeBagWriter:
         nothing written before; with fsync=True also os.fsync it (survives a power loss)."""
         storage = getattr(self._writer, "storage", None)
         chunk = getattr(storage, "chunk", None)
-        if chunk is not None and chunk.bio.tell() and hasattr(storage, "close_chunk"):
-            storage.close_chunk()
+        if chunk is not None and chunk.bio.tell() and _has_chunks(storage):
+            _close_chunk(storage)
             storage.bio.flush()
             if self.fsync:
                 os.fsync(storage.bio.fileno())
@@ -406,7 +461,7 @@ class EpisodeBagWriter:
         if self._closed:
             return
         self._closed = True
-        self._writer.close()
+        _close_writer(self._writer)
         if sync:
             self.sync()
 
@@ -476,6 +531,7 @@ class BagContents:
     truncated: bool
     error: str = ""
     raw: list = field(default_factory=list)   # (topic, msgtype, t_ns, cdr bytes) if requested
+    damage: list = field(default_factory=list)   # why each dropped chunk or record was dropped
 
 
 def find_bag_files(path: str | os.PathLike) -> list[Path]:
@@ -495,30 +551,109 @@ def find_bag_files(path: str | os.PathLike) -> list[Path]:
     return files
 
 
-def _iter_records(fh):
-    """(schemas, channels, messages) from an MCAP stream, stopping cleanly at a cut or corrupt tail."""
-    from mcap.records import Channel, Message, Schema
+_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")          # opcode, record length
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER = 0x03, 0x04, 0x05, 0x06, 0x02
+
+
+def _one_record(head: bytes, body: bytes, **options) -> list:
+    """The records mcap's StreamReader reads from one top-level record held in memory (a chunk: the
+    records inside it, its CRC checked when it has one).  Every read is bounded by the record's bytes,
+    so a damaged length field cannot make the reader allocate more than the file holds."""
+    import io
+    from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
 
-    reader = StreamReader(fh, record_size_limit=1 << 30, validate_crcs=True)   # a torn chunk is an error, not data
-    it = reader.records
-    while True:
+    stream = io.BytesIO(head + body)
+    out = []
+    try:
+        for rec in StreamReader(stream, skip_magic=True, record_size_limit=len(body), **options).records:
+            out.append(rec)
+    except EndOfFile:
+        if stream.tell() < len(head) + len(body):
+            raise
+    return out
+
+
+def _chunk_problem(chunk) -> str:
+    """Why a chunk cannot be decompressed safely ("" if it can): the size it declares, its compression."""
+    if chunk.compression not in ("", "zstd", "lz4"):
+        return f"unknown compression {chunk.compression[:40]!r}"
+    if not 0 <= chunk.uncompressed_size <= MAX_CHUNK_BYTES:
+        return f"declares {chunk.uncompressed_size} bytes uncompressed (at most {MAX_CHUNK_BYTES} are read)"
+    if chunk.compression == "zstd":
+        import zstandard
         try:
-            rec = next(it)
-        except StopIteration:
+            size = zstandard.frame_content_size(chunk.data)
+        except zstandard.ZstdError as exc:
+            return f"not a zstd frame ({exc})"
+        if size >= 0 and size != chunk.uncompressed_size:
+            return f"its zstd frame holds {size} bytes, the chunk declares {chunk.uncompressed_size}"
+    elif chunk.compression == "" and len(chunk.data) != chunk.uncompressed_size:
+        return f"holds {len(chunk.data)} bytes, declares {chunk.uncompressed_size}"
+    return ""
+
+
+def _iter_records(fh, size: int):
+    """("record", Schema | Channel | Message), ("footer", None), ("damaged", reason) for a chunk or a
+    record that is dropped (the reading goes on after it), and ("error", reason) where the readable
+    part ends (a cut or a length field that points past the end of the file).
+
+    The top-level records are framed here (opcode, length: the MCAP format) and each is parsed by
+    mcap's StreamReader from its own bytes; a chunk's CRC (written by EpisodeBagWriter; 0 in bags
+    written before, which are then not checked) is verified before any of its messages is used."""
+    from mcap.records import Channel, Chunk, Message, Schema
+
+    pos = len(_MAGIC)
+    fh.seek(pos)
+    while True:
+        head = fh.read(_RECORD_HEAD.size)
+        if len(head) < _RECORD_HEAD.size:
+            yield ("error", f"cut at byte {pos} of {size}: no MCAP footer (the writer did not close the file)"
+                   if not head else f"cut at byte {pos} of {size}, inside a record header")
             return
-        except Exception as exc:  # noqa: BLE001 - any decoder error marks where the readable part ends
-            # A record cut by a kill (McapError EndOfFile), a torn chunk (zstd/CRC error): the tail is lost.
-            yield ("error", f"{type(exc).__name__}: {exc}")
+        opcode, length = _RECORD_HEAD.unpack(head)
+        left = size - pos - _RECORD_HEAD.size
+        if length > left:
+            yield ("error", f"record at byte {pos} (opcode 0x{opcode:02x}) declares {length} bytes, "
+                   f"{left} are left: the file is cut or this length is damaged")
             return
-        if isinstance(rec, (Schema, Channel, Message)):
-            yield ("record", rec)
-        elif type(rec).__name__ == "Footer":
-            yield ("footer", rec)
+        body = fh.read(length)
+        where = f"record at byte {pos} (opcode 0x{opcode:02x})"
+        pos += _RECORD_HEAD.size + length
+        if opcode == _OP_FOOTER:
+            yield ("footer", None)
+            return
+        if opcode not in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK):
+            continue                      # indexes, statistics, metadata: rebuilt from the data
+        try:
+            if opcode == _OP_CHUNK:
+                (chunk,) = _one_record(head, body, emit_chunks=True)
+                if not isinstance(chunk, Chunk):
+                    raise ValueError("not a chunk")
+                problem = _chunk_problem(chunk)
+                if problem:
+                    yield ("damaged", f"chunk at byte {pos - length - _RECORD_HEAD.size} dropped: {problem}")
+                    continue
+                recs = _one_record(head, body, validate_crcs=True)
+            else:
+                recs = _one_record(head, body)
+        except Exception as exc:  # noqa: BLE001 - any decoder error: this record is damaged, the next is read
+            what = "chunk" if opcode == _OP_CHUNK else "record"
+            yield ("damaged", f"{what} at byte {pos - length - _RECORD_HEAD.size} dropped: "
+                   f"{type(exc).__name__}: {str(exc)[:200]}")
+            continue
+        for rec in recs:
+            if isinstance(rec, (Schema, Channel, Message)):
+                yield ("record", rec)
 
 
 def read_bag_file(path: str | os.PathLike, keep_raw: bool = False) -> BagContents:
-    """Read one .mcap file of episode bags, tolerating a cut or corrupt tail (truncated=True)."""
+    """Read one .mcap file of episode bags, tolerating a cut tail and damaged chunks.
+
+    A cut or a damage that ends the readable part sets truncated (error: why); a damaged chunk or
+    record is dropped, named in `damage`, and the reading goes on after it (truncated is set too:
+    the file was not read whole).  The episodes of a file with damage carry it (Episode.damage)."""
     path = Path(path)
     store = typestore()
     schemas, channels = {}, {}
@@ -526,40 +661,68 @@ def read_bag_file(path: str | os.PathLike, keep_raw: bool = False) -> BagContent
     types: dict[str, str] = {}
     msgs: list[tuple[str, int, object]] = []
     raw = []
+    pending = []
+    damage: list[str] = []
     truncated, error, footer = False, "", False
+    size = path.stat().st_size
     with open(path, "rb") as fh:
-        head = fh.read(8)
-        if head != b"\x89MCAP0\r\n":
+        if fh.read(len(_MAGIC)) != _MAGIC:
             raise BagError(f"{path}: not an MCAP file (bad magic)")
-        fh.seek(0)
-        for kind, rec in _iter_records(fh):
+        for kind, rec in _iter_records(fh, size):
             if kind == "error":
                 truncated, error = True, rec
                 break
+            if kind == "damaged":
+                damage.append(rec)
+                continue
             if kind == "footer":
                 footer = True
                 continue
             name = type(rec).__name__
             if name == "Schema":
-                schemas[rec.id] = rec
+                schemas.setdefault(rec.id, rec)
             elif name == "Channel":
-                channels[rec.id] = rec
+                channels.setdefault(rec.id, rec)
             else:
-                ch = channels.get(rec.channel_id)
-                if ch is None:
-                    continue
-                msgtype = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
-                counts[ch.topic] = counts.get(ch.topic, 0) + 1
-                types[ch.topic] = msgtype
-                if keep_raw:
-                    raw.append((ch.topic, msgtype, rec.log_time, bytes(rec.data)))
-                if ch.topic in TOPICS and msgtype == TOPICS[ch.topic]:
-                    msgs.append((ch.topic, rec.log_time, store.deserialize_cdr(bytes(rec.data), msgtype)))
+                pending.append(rec)
+    # Channels are resolved once the whole file is read: the summary section repeats every schema and
+    # channel, so messages after a damaged first chunk keep theirs.
+    for rec in pending:
+        ch = channels.get(rec.channel_id)
+        if ch is None:
+            continue
+        msgtype = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+        counts[ch.topic] = counts.get(ch.topic, 0) + 1
+        types[ch.topic] = msgtype
+        if keep_raw:
+            raw.append((ch.topic, msgtype, rec.log_time, bytes(rec.data)))
+        if ch.topic in TOPICS and msgtype == TOPICS[ch.topic]:
+            try:
+                msgs.append((ch.topic, rec.log_time, store.deserialize_cdr(bytes(rec.data), msgtype)))
+            except Exception as exc:  # noqa: BLE001 - an undecodable message is damage, not a crash
+                damage.append(f"{ch.topic} message at {rec.log_time} ns undecodable: {type(exc).__name__}")
     if not footer and not truncated:
         truncated, error = True, "no MCAP footer (the writer did not close the file)"
+    if damage:
+        truncated = True
+        error = error or damage[0]
     episodes = _assemble(msgs, path)
+    for e in episodes:
+        reasons = damage + ([e.damage] if e.damage else [])
+        if reasons:
+            e.damage = "; ".join(reasons[:3]) + (f" (and {len(reasons) - 3} more)" if len(reasons) > 3 else "")
     return BagContents(path=path, episodes=episodes, topic_counts=counts, topic_types=types,
-                       truncated=truncated, error=error, raw=raw)
+                       truncated=truncated, error=error, raw=raw, damage=damage)
+
+
+def _step_gap(steps) -> str:
+    """Why an episode's recorded state steps (sorted) are not 0, 1, ... whole, or ""."""
+    if not steps or steps == list(range(len(steps))):
+        return ""
+    missing = sorted(set(range(int(steps[-1]) + 1)) - set(steps))
+    if missing:
+        return f"states missing inside the episode (steps {missing[:5]}{' ...' if len(missing) > 5 else ''})"
+    return "states recorded twice or not from step 0"
 
 
 def _assemble(msgs, path: Path) -> list[Episode]:
@@ -601,6 +764,7 @@ def _assemble(msgs, path: Path) -> list[Episode]:
                                     qd=e2, a=e6, hand=e2, hand_velocity=e2, u=e6, info=info, path=str(path)))
             continue
         st.sort(key=lambda x: x[1].step)
+        gap = _step_gap([int(m.step) for _, m in st])
         q = np.array([m.q for _, m in st], dtype=float)
         qd = np.array([m.qd for _, m in st], dtype=float)
         a = np.array([m.activation for _, m in st], dtype=float)
@@ -637,20 +801,29 @@ def _assemble(msgs, path: Path) -> list[Episode]:
             episode_id=eid, target=target, controller=info.get("controller", c[0].controller if c else ""),
             policy_version=int(info.get("policy_version", 0)), t=t[:k + 1], q=q[:k + 1], qd=qd[:k + 1],
             a=a[:k + 1], hand=hand[:k + 1], hand_velocity=hv[:k + 1], u=u[:k], labels=lab_u,
-            labeller=labeller, result=summary, info=info, path=str(path)))
+            labeller=labeller, result=summary, info=info, path=str(path), damage=gap))
     return episodes
 
 
-def read_episodes(path: str | os.PathLike, complete_only: bool = False) -> list[Episode]:
+def read_episodes(path: str | os.PathLike, complete_only: bool = False,
+                  allow_damaged: bool = True) -> list[Episode]:
     """All episodes of a bag folder, a .mcap file or a directory of bag folders, in path order.
 
     Cut recordings give their whole steps (result None); complete_only=True keeps finished episodes.
+    A damaged chunk is dropped with its reason in Episode.damage; allow_damaged=False refuses such
+    an episode instead (BagError naming the bag and the damage: training must not learn from it).
     Raises BagError for corrupt or foreign files and bags of a newer format version.
     """
     out = []
     for f in find_bag_files(path):
         contents = read_bag_file(f)
-        out.extend(e for e in contents.episodes if e.complete or not complete_only)
+        for e in contents.episodes:
+            if complete_only and not e.complete:
+                continue
+            if e.damage and not allow_damaged:
+                raise BagError(f"{f}: episode {e.episode_id} is damaged ({e.damage}); `adaptive-reach bag "
+                               f"repair` keeps its readable part, or remove the bag")
+            out.append(e)
     return out
 
 
@@ -660,8 +833,19 @@ def bag_info(path: str | os.PathLike) -> str:
     for f in find_bag_files(path):
         c = read_bag_file(f)
         size = f.stat().st_size
-        state = "cut short: " + c.error if c.truncated else "complete"
+        if c.damage:
+            state = f"DAMAGED: {len(c.damage)} part(s) dropped"
+        elif c.truncated:
+            state = "cut short: " + c.error
+        else:
+            state = "complete"
         lines.append(f"{f}  ({size / 1024:.1f} KiB, {state})")
+        for d in c.damage[:10]:
+            lines.append(f"  damaged: {d}")
+        if len(c.damage) > 10:
+            lines.append(f"  damaged: ... {len(c.damage) - 10} more")
+        if c.damage and c.error and c.error not in c.damage:
+            lines.append(f"  cut short: {c.error}")
         for topic in sorted(c.topic_counts):
             lines.append(f"  {topic:<22} {c.topic_types.get(topic, ''):<36} {c.topic_counts[topic]:>6} msgs")
         for e in c.episodes:
@@ -675,14 +859,19 @@ def bag_info(path: str | os.PathLike) -> str:
                 lines.append(f"  episode {e.episode_id}: target ({e.target[0]:+.3f}, {e.target[1]:+.3f}) "
                              f"controller {e.controller or '?'}  {e.steps} steps recorded, no result "
                              f"(recording was cut)")
+            if e.damage:
+                lines.append(f"    damaged: {e.damage}")
     return "\n".join(lines)
 
 
 def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None) -> Path:
-    """Rewrite a cut or index-less bag as a complete rosbag2 folder holding every readable message.
+    """Rewrite a cut, index-less or damaged bag as a complete rosbag2 folder holding every readable
+    message (a damaged chunk's messages are lost; everything else is kept).
 
     path: the bag folder (or its .mcap).  out: where to write (default: replace path in place, the
-    original .mcap kept as <name>.mcap.orig).  Returns the repaired folder.
+    original folder kept as <name>.orig; a repair of a folder repaired before keeps that first
+    original and moves the folder it replaces to <name>.orig.2, .3, ...: nothing is deleted).
+    Returns the repaired folder.
     """
     from rosbags.rosbag2 import StoragePlugin
     from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
@@ -710,17 +899,27 @@ def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None)
         writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
     writer.open()
     conns = {}
+    fast = _fast_mcap(writer)
     for c in contents:
         for topic, msgtype, t_ns, data in c.raw:
             if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(conns[topic], t_ns, data)
-    writer.close()
+                if msgtype in TOPICS.values():
+                    msgdef, rihs01 = _definition(msgtype)
+                    conns[topic] = writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01)
+                elif msgtype in store.types:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+                else:
+                    conns[topic] = None        # a channel whose schema was lost: nothing to write it with
+            if conns[topic] is not None:
+                _write_message(writer, fast, conns[topic], t_ns, data)
+    _close_writer(writer)
     if in_place:
         final = folder
         backup = folder.with_name(folder.name + ".orig")
-        if backup.exists():
-            shutil.rmtree(backup)
+        n = 2
+        while backup.exists():
+            backup = folder.with_name(f"{folder.name}.orig.{n}")
+            n += 1
         folder.rename(backup)
         target.rename(final)
         # The new folder's mcap is named after the temporary folder: give it the folder's name.

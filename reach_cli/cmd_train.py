@@ -1,30 +1,43 @@
-"""adaptive-reach train --bags bags/demos_L [MORE ...] --out policies/pi0.npz [--profile paper]
+"""adaptive-reach train --bags bags/demos_L [MORE ...] [--out FILE] [--force] [--profile paper]
 [--iterations N] [--population N] [--inputs absolute|relative] [--seed S] [--dagger ROUNDS]: an XCSF
-policy from demonstration bags (optionally DAgger rounds on the demonstrations' targets)."""
+policy from demonstration bags (optionally DAgger rounds on the demonstrations' targets).
+
+The policy goes to --out (default policies/pi_trained.npz); an existing file is never replaced
+without --force, so the shipped policies (policies/pi0.npz, ...) stay as they are.  Damaged episodes
+(a chunk of their bag failed its checksum) are refused: the command names them and writes nothing."""
 
 from __future__ import annotations
 
 import time
 
 
+DEFAULT_OUT = "policies/pi_trained.npz"
+
+
 def add_arguments(p) -> None:
     p.add_argument("--bags", nargs="+", default=["bags/demos_L"],
-                   help="one or more folders of episode bags: demonstrations and relabelled states")
-    p.add_argument("--out", default="policies/pi0.npz", help="policy file to write")
+                   help="one or more folders of episode bags: demonstrations and relabelled states "
+                        "(default: bags/demos_L)")
+    p.add_argument("--out", default=DEFAULT_OUT,
+                   help=f"policy file to write (default: {DEFAULT_OUT}); an existing file is refused "
+                        f"unless --force")
+    p.add_argument("--force", action="store_true", help="replace --out if it exists")
     p.add_argument("--profile", default="default", choices=["default", "paper"],
-                   help="XCSF settings: default (what measures best) or paper (Marin & Sigaud's)")
+                   help="XCSF settings: default (what measures best) or paper (Marin & Sigaud's); "
+                        "default: default")
     p.add_argument("--iterations", type=int, default=None, help="learning iterations (profile default)")
     p.add_argument("--population", type=int, default=None,
                    help="XCSF's largest population (profile default: 500 / the paper's)")
     p.add_argument("--inputs", choices=["absolute", "relative"], default="absolute",
-                   help="the policy's first two inputs: the target (the paper's) or the hand-to-target error")
+                   help="the policy's first two inputs: the target (the paper's) or the hand-to-target error "
+                        "(default: absolute)")
     p.add_argument("--error-gain", type=float, default=None, help="gain on the error (--inputs relative)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the learner")
+    p.add_argument("--seed", type=int, default=0, help="seed of the learner (default: 0)")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
-                   help="DAgger rounds: the planner relabels the states the policy visits")
+                   help="DAgger rounds: the planner relabels the states the policy visits (default: 0)")
     p.add_argument("--jobs", type=int, default=None, help="relabelling worker processes")
     p.add_argument("--relabel-out", default=None, help="where relabelled episode bags go")
-    p.add_argument("--max-states", type=int, default=400, help="DAgger: states relabelled per round at most")
+    p.add_argument("--max-states", type=int, default=400, help="DAgger: states relabelled per round at most (default: 400)")
 
 
 def run(args) -> int:
@@ -34,9 +47,26 @@ def run(args) -> int:
     from arm_sim.progress import Progress
     from xcsf_policy.policy import PolicySettings, train_policy, xcsf_params_for
 
+    from pathlib import Path
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out} exists already; give another --out or --force to replace it")
+    if out.suffix != ".npz":
+        raise ValueError(f"--out {out}: a policy file ends in .npz")
+    for name in ("iterations", "population", "jobs", "max_states"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    if args.dagger < 0:
+        raise ValueError(f"--dagger must be >= 0, got {args.dagger}")
+    if args.error_gain is not None and not (np.isfinite(args.error_gain) and args.error_gain > 0):
+        raise ValueError(f"--error-gain must be a positive number, got {args.error_gain}")
     episodes = []
     for folder in args.bags:   # finished demonstrations and relabelled states (DAgger's bags)
-        found = [e for e in bags.read_episodes(folder) if e.complete or e.labels is not None]
+        # a damaged episode (a chunk failed its CRC, states missing) is refused, never learnt from
+        found = [e for e in bags.read_episodes(folder, allow_damaged=False)
+                 if e.complete or e.labels is not None]
         if not found:
             raise ValueError(f"no complete or relabelled episodes in {folder}")
         episodes += found
