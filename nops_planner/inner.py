@@ -20,6 +20,7 @@ Two task costs of a plan (u_0..u_{N-1}, x_0..x_N) can drive the duration search:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -29,7 +30,7 @@ from arm_sim.params import ArmParams
 from arm_sim.plant import hand_position, hand_velocity, inverse_kinematics, mass_matrix
 from arm_sim.task import in_goal
 
-from . import arm_model
+from . import _kernels, arm_model
 from .ilqr import (CostDerivatives, Linearization, TerminalConstrainedProblem,
                    solve_augmented_lagrangian)
 from .settings import NOPSSettings
@@ -273,10 +274,13 @@ def solve_fixed_duration(params: ArmParams, x0: np.ndarray, targets: np.ndarray,
     if effort_scale is None:
         effort_scale = estimate_effort(params, x0, q_target, n_steps)
     effort_scale = np.broadcast_to(np.asarray(effort_scale, dtype=float), (P,)).copy()
+    warm = warm if warm is not None else [None] * P
+    if uses_compiled(params, settings):
+        return _solve_compiled(params, settings, x0, targets, q_target, n_steps, effort_scale, warm,
+                               warm_iterations)
     problem = ReachProblem(params, x0, q_target, n_steps, effort_scale, settings)
     N = problem.horizon
     U0 = np.where(problem.live[:, :, None], settings.initial_command, 0.0) * np.ones((P, N, 6))
-    warm = warm if warm is not None else [None] * P
     for p, w in enumerate(warm):
         if w is None:
             continue
@@ -319,4 +323,90 @@ def solve_fixed_duration(params: ArmParams, x0: np.ndarray, targets: np.ndarray,
             terminal_speed=speed, residual_norm=float(al.residual_norm[p]),
             multipliers=problem.multipliers[p].copy(), penalty=float(problem.penalty[p]),
             effort_scale=float(effort_scale[p])))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Compiled backend
+# ---------------------------------------------------------------------------------------------------
+def uses_compiled(params: ArmParams, settings: NOPSSettings) -> bool:
+    """True when settings select the compiled inner solver and it applies: the linear muscle law
+    with analytic derivatives (the hill law and finite differences stay on the numpy path)."""
+    return (settings.backend == "compiled" and params.muscle_law == "linear"
+            and settings.derivatives in ("auto", "analytic"))
+
+
+@functools.lru_cache(maxsize=16)
+def plant_constants(params: ArmParams) -> tuple[np.ndarray, np.ndarray]:
+    """(pp, G): the plant constants at _kernels.P_* and the torque map (6, 2) of params."""
+    k1, k2, k3 = params.inertia_constants
+    (b11, b12), (b21, b22) = params.damping
+    (lo1, lo2), (hi1, hi2) = params.q_min, params.q_max
+    pp = np.array([k1, k2, k3, b11, b12, b21, b22, params.dt, lo1, lo2, hi1, hi2, params.l1,
+                   params.l2, params.goal_radius, params.goal_speed, params.gamma, params.dt_control,
+                   params.alpha, params.beta], dtype=float)
+    assert pp.size == _kernels.N_PP
+    return pp, np.ascontiguousarray(params.torque_map, dtype=float)
+
+
+@functools.lru_cache(maxsize=16)
+def solver_constants(settings: NOPSSettings, substeps: int, warm: bool
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(fs, si, alphas, hs): float and integer solver settings at _kernels.F_* / S_*, the line-search
+    step sizes and the terminal residual scale diag(S) (4,)."""
+    il = settings.ilqr_settings(warm=warm)
+    fs = np.array([il.tol_rel, il.tol_abs, il.tol_grad, il.reg_init, il.reg_min, il.reg_max,
+                   il.reg_factor, il.armijo, il.qp_tol, il.al_penalty_growth, il.al_penalty_max,
+                   il.al_shrink, il.constraint_tol, settings.barrier_weight], dtype=float)
+    si = np.array([il.max_iterations, il.qp_max_iterations, il.al_max_outer, il.max_total_iterations,
+                   substeps], dtype=np.int64)
+    assert fs.size == _kernels.N_FS and si.size == _kernels.N_SI
+    hs = np.array([1.0 / settings.terminal_q_scale] * 2 + [1.0 / settings.terminal_qd_scale] * 2)
+    return fs, si, np.asarray(il.line_search, dtype=float), hs
+
+
+def _solve_compiled(params: ArmParams, settings: NOPSSettings, x0: np.ndarray, targets: np.ndarray,
+                    q_target: np.ndarray, n_steps: np.ndarray, effort_scale: np.ndarray,
+                    warm: Sequence[Optional[WarmStart]], warm_iterations: bool) -> list[InnerResult]:
+    """solve_fixed_duration by the compiled kernels, one problem after the other.  The reference
+    solves a batch padded to its longest problem, and its gradient criterion averages over that
+    horizon: the kernels get it as n_pad, so both take the same decisions."""
+    pp, G = plant_constants(params)
+    fs, si, alphas, hs = solver_constants(settings, params.substeps, bool(warm_iterations))
+    joint_range = allowed_range(params, settings, x0[:, 0:2], q_target)
+    n_pad = int(n_steps.max())
+    gamma, dt_c = params.gamma, params.dt_control
+    disc = gamma ** np.arange(n_pad) * dt_c
+    summary = np.empty(7)
+    info = np.empty(_kernels.N_INFO)
+    out = []
+    for p in range(n_steps.size):
+        n = int(n_steps[p])
+        w = warm[p]
+        if w is None:
+            U = np.full((n, 6), settings.initial_command)
+        else:
+            U = np.ascontiguousarray(resample_commands(w.commands, n))
+        mult = (np.zeros(4) if w is None or w.multipliers is None
+                else np.array(w.multipliers, dtype=float))
+        pen = np.array([settings.al_penalty_init if w is None or w.penalty is None
+                        else float(w.penalty)])
+        xt = np.array([q_target[p, 0], q_target[p, 1], 0.0, 0.0])
+        wu = disc[:n] / effort_scale[p]
+        X = np.empty((n + 1, 4))
+        K = np.empty((n, 6, 4))
+        _kernels.solve_al(pp, G, fs, si, alphas, x0[p], n, n_pad, wu, joint_range.lower[p],
+                          joint_range.upper[p], xt, hs, mult, pen, X, U, K, info)
+        _kernels.summarize(pp, X, U, n, targets[p, 0], targets[p, 1], summary)
+        reach_step = int(summary[4]) or None
+        plan_objective, episode_objective = float(summary[5]), float(summary[6])
+        objective = episode_objective if settings.duration_objective == "episode" else plan_objective
+        out.append(InnerResult(
+            n_steps=n, commands=U, states=X, gains=K, effort=float(summary[0]),
+            objective=objective, plan_objective=plan_objective, episode_objective=episode_objective,
+            reach_step=reach_step, cost=float(info[_kernels.I_COST]),
+            iterations=int(info[_kernels.I_ITER]), converged=bool(info[_kernels.I_CONV]),
+            reached=bool(summary[1]), terminal_distance=float(summary[2]),
+            terminal_speed=float(summary[3]), residual_norm=float(info[_kernels.I_HNORM]),
+            multipliers=mult, penalty=float(pen[0]), effort_scale=float(effort_scale[p])))
     return out
