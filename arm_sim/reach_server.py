@@ -129,6 +129,10 @@ class ReachServer:
 
     def goal_request_callback(self, goal):
         target, reason = self.check_target(convert.point_xy(goal.target))
+        limit = goal.time_limit
+        if target is not None and not (math.isfinite(limit) and limit >= 0.0):
+            target, reason = None, (f"time_limit {limit} s: a finite number of seconds >= 0 "
+                                    f"(0: the task's T_max)")
         if target is None:
             self.node.get_logger().warning(f"Reach goal refused: {reason}")
             return GoalResponse.REJECT

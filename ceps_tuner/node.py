@@ -103,6 +103,7 @@ class CEPSTunerNode(Node):
 
     def version_callback(self, msg: UInt32):
         self.policy_node_version = int(msg.data)
+        self.adapter.observe_running_version(int(msg.data))
 
     async def _in_thread(self, fn, feedback=None):
         """Run fn() in a worker thread, awaiting it without blocking the executor."""
@@ -163,14 +164,20 @@ class CEPSTunerNode(Node):
             version, message = self.adapter.accept(cand, checked)
             out["message"] = message
             if version is not None:
-                idx, values = self.adapter.sparse_update(old_theta)
                 msg = PolicyParameters()
                 msg.header.stamp = self.get_clock().now().to_msg()
                 msg.policy_version = version
-                msg.base_version = version - 1
-                msg.sparse = True
-                msg.indices = idx.tolist()
-                msg.values = values.tolist()
+                base = self.adapter.update_base
+                if base is not None:       # the node runs the weights this version was tuned from
+                    idx, values = self.adapter.sparse_update(old_theta)
+                    msg.base_version = base
+                    msg.sparse = True
+                    msg.indices = idx.tolist()
+                    msg.values = values.tolist()
+                else:                      # it runs another version: every weight
+                    msg.base_version = self.policy_node_version or 0
+                    msg.sparse = False
+                    msg.theta = self.adapter.policy.get_param_vector().tolist()
                 msg.source = f"{method} target ({target[0]:.3f}, {target[1]:.3f})"
                 self.params_pub.publish(msg)
                 out.update(accepted=True, version=version)
@@ -182,10 +189,9 @@ class CEPSTunerNode(Node):
 
     # ---- Adapt action ----
     def adapt_goal_callback(self, goal):
-        target, reason = self.driver.check_target(convert.point_xy(goal.target))
-        method = goal.method or "lceps"
-        if target is None or method not in METHODS:
-            self.get_logger().warning(f"Adapt goal refused: {reason or 'unknown method ' + method}")
+        reason = adapt_goal_problem(self.driver, goal)
+        if reason:
+            self.get_logger().warning(f"Adapt goal refused: {reason}")
             return GoalResponse.REJECT
         return GoalResponse.ACCEPT
 
@@ -243,6 +249,26 @@ class CEPSTunerNode(Node):
             self.get_logger().error(f"online adaptation failed: {type(exc).__name__}: {exc}")
         finally:
             self.busy = False
+
+
+#: Largest Adapt budget a goal may ask for: iterations, and seconds of tuning.
+MAX_ADAPT_ITERATIONS = 100_000
+MAX_ADAPT_SECONDS = 24 * 3600.0
+
+
+def adapt_goal_problem(driver, goal) -> str:
+    """Why an Adapt goal is refused ("" if it is accepted): its target, method or budget."""
+    target, reason = driver.check_target(convert.point_xy(goal.target))
+    if target is None:
+        return reason
+    method = goal.method or "lceps"
+    if method not in METHODS:
+        return f"unknown method {method[:60]!r} (one of {', '.join(METHODS)})"
+    if not 0 <= goal.iterations <= MAX_ADAPT_ITERATIONS:
+        return f"iterations {goal.iterations} outside [0, {MAX_ADAPT_ITERATIONS}] (0: the node's default)"
+    if not (math.isfinite(goal.time_limit) and 0.0 <= goal.time_limit <= MAX_ADAPT_SECONDS):
+        return f"time_limit {goal.time_limit} s outside [0, {MAX_ADAPT_SECONDS:g}] (0: none)"
+    return ""
 
 
 def _capture(fn):

@@ -6,6 +6,13 @@ the model is rejected.  An improving candidate is then checked by one real episo
 through the simulator) and accepted only if that episode also improves on cost_before; an accepted
 version is saved atomically (policies/versions/policy_vNNNN.npz) before it is published, so a crash
 never leaves a half-written policy and a rejected update leaves the running policy untouched.
+
+Versions: the policy node is their authority.  The adapter learns the running version from it
+(observe_running_version, from /policy/version) and numbers a new version past the running one, its
+own and every version saved in save_dir (so later runs continue the numbering and never replace a
+saved file), within the node's bounds (xcsf_policy.node.check_update_bounds).  While its weights are
+those of the running version, an update is sparse against it; otherwise (the node runs a version the
+adapter did not make) the update carries every weight.
 """
 
 from __future__ import annotations
@@ -62,10 +69,31 @@ class OnlineAdapter:
         self.lock = threading.Lock()
         self.accepted: list[dict] = []
         self.rejected: list[dict] = []
+        #: the policy node's running version (None until heard), and whether the adapter's weights are
+        #: that version's (then updates are sparse against it)
+        self.node_version: Optional[int] = None
+        self.synced = True
+        #: the running version the last accepted version's sparse update is against (None: send every
+        #: weight, the adapter did not hold the running version's weights)
+        self.update_base: Optional[int] = None
 
     @property
     def version(self) -> int:
         return self.policy.version
+
+    def observe_running_version(self, version: int) -> None:
+        """The policy node's running version (its latched /policy/version)."""
+        with self.lock:
+            self.node_version = int(version)
+            self.synced = self.node_version == self.policy.version
+
+    def next_version(self) -> int:
+        """The version a newly accepted candidate gets: past the running, the adapter's own and every
+        saved version, within the policy node's jump bound."""
+        from xcsf_policy.node import MAX_VERSION_JUMP, highest_saved_version
+        running = self.node_version if self.node_version is not None else self.policy.version
+        v = max(self.policy.version, running, highest_saved_version(self.save_dir)) + 1
+        return min(v, running + MAX_VERSION_JUMP)
 
     def model_cost(self, theta: np.ndarray, target: np.ndarray) -> float:
         return float(PolicyEvaluator(self.policy).costs(theta, np.asarray(target).reshape(1, 2))[0])
@@ -107,16 +135,27 @@ class OnlineAdapter:
         if not np.isfinite(checked_cost) or checked_cost >= cand.cost_before:
             self.rejected.append({"target": cand.target.tolist(), "reason": "check episode"})
             return None, f"the check episode did not improve ({checked_cost:+.5f} >= {cand.cost_before:+.5f})"
+        from xcsf_policy.node import MAX_ABS_WEIGHT, check_update_bounds
         with self.lock:
             if self.version != cand.base_version:
                 return None, f"the policy moved on (version {self.version}, candidate from {cand.base_version})"
+            version = self.next_version()
+            running = self.node_version if self.node_version is not None else self.policy.version
+            refusal = check_update_bounds(version, running, theta=cand.theta)
+            if refusal:
+                self.rejected.append({"target": cand.target.tolist(), "reason": refusal})
+                return None, f"the policy node would refuse it: {refusal} (|w| <= {MAX_ABS_WEIGHT:g})"
             new = self.policy.copy()
             new.set_param_vector(cand.theta)
-            new.version = self.version + 1
+            new.version = version
             new.provenance = {**new.provenance, "last_update": {
                 "method": cand.method, "target": cand.target.tolist(), "cost_before": cand.cost_before,
                 "cost_after": cand.cost_after, "checked_cost": checked_cost, "iterations": cand.iterations}}
-            path = new.save(self.save_dir / f"policy_v{new.version:04d}.npz")
+            path, n = self.save_dir / f"policy_v{version:04d}.npz", 2
+            while path.exists():                   # never replace a saved version
+                path, n = self.save_dir / f"policy_v{version:04d}-{n}.npz", n + 1
+            path = new.save(path)
+            self.update_base = running if self.synced else None
             self.policy = new
         self.accepted.append({"version": new.version, "target": cand.target.tolist(), "path": str(path),
                               "cost_before": cand.cost_before, "cost_after": cand.cost_after,

@@ -29,7 +29,10 @@ def add_arguments(p) -> None:
     p.add_argument("--bag-dir", default="bags/live", help="episode bags of the live system")
     p.add_argument("--no-tuner", action="store_true", help="do not start the tuner")
     p.add_argument("--loopback", action="store_true", help="keep DDS on this machine (as the tests do)")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: Ctrl-C)")
+    p.add_argument("--duration", type=float, default=0.0,
+                   help="stop after this many seconds (default: 0, until Ctrl-C)")
+    p.add_argument("--force", action="store_true",
+                   help="start even if another system answers on this ROS domain")
     layout = p.add_mutually_exclusive_group()
     layout.add_argument("--compose", dest="compose", action="store_const", const=True, default=None,
                         help="the simulator and the policy node in one process (arm_sim.compose; the "
@@ -57,7 +60,8 @@ def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=N
     policy = str(Path(policy).resolve())
     bag_dir = str(Path(bag_dir).resolve())
     log_dir = log_dir or Path(bag_dir) / "logs"
-    sim, pol = {"mode": mode, "bag_dir": bag_dir}, {"policy_file": policy}
+    save_dir = str(Path(bag_dir).parent.parent / "policies" / "versions")
+    sim, pol = {"mode": mode, "bag_dir": bag_dir}, {"policy_file": policy, "save_dir": save_dir}
     if compose is None:
         compose = default_compose(mode)
     if compose:
@@ -70,16 +74,61 @@ def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=N
                  NodeProcess("xcsf_policy", pol, env=env, log_dir=log_dir)]
     if tuner:
         params = {"policy_file": policy, "online": True,
-                  "save_dir": str(Path(bag_dir).parent.parent / "policies" / "versions"),
+                  "save_dir": save_dir,
                   **TUNER_DEFAULTS, **(tuner_params or {})}
         nodes.append(NodeProcess("ceps_tuner", params, env=env, log_dir=log_dir))
     return nodes
 
 
+#: The nodes of a running system, as the ROS graph names them.
+SYSTEM_NODES = ("arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner")
+
+
+def running_systems(env=None, wait: float = 2.0) -> list[str]:
+    """The fully qualified names of this project's nodes already on the ROS domain of env (seen
+    within `wait` s of discovery, in a child process so this one's environment and signals stay
+    as they are)."""
+    import json
+    import os
+    import subprocess
+    code = ("import json, time, rclpy\n"
+            "from rclpy.signals import SignalHandlerOptions\n"
+            "rclpy.init(signal_handler_options=SignalHandlerOptions.NO)\n"
+            "n = rclpy.create_node('adaptive_reach_bringup_probe')\n"
+            f"names = {list(SYSTEM_NODES)!r}\n"
+            f"end = time.monotonic() + {float(wait)!r}\n"
+            "found = []\n"
+            "while time.monotonic() < end and not found:\n"
+            "    time.sleep(0.1)\n"
+            "    found = [ns.rstrip('/') + '/' + nm for nm, ns in n.get_node_names_and_namespaces() if nm in names]\n"
+            "if found:\n"
+            "    time.sleep(0.3)\n"
+            "    found = sorted({ns.rstrip('/') + '/' + nm for nm, ns in n.get_node_names_and_namespaces() if nm in names})\n"
+            "print(json.dumps(found))\n"
+            "n.destroy_node(); rclpy.try_shutdown()\n")
+    try:
+        out = subprocess.run([sys.executable, "-c", code], env=env or dict(os.environ), capture_output=True,
+                             text=True, timeout=wait + 30.0)
+        return json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else []
+    except (subprocess.TimeoutExpired, ValueError, IndexError):
+        return []
+
+
 def run(args) -> int:
+    import os
+
     from reach_cli.processes import loopback_env
 
+    import math
+    if not (math.isfinite(args.duration) and args.duration >= 0):
+        raise ValueError(f"--duration must be a number of seconds >= 0 (0: until Ctrl-C), got {args.duration}")
     env = loopback_env() if args.loopback else None
+    if not args.force:
+        found = running_systems(env)
+        if found:
+            domain = (env or os.environ).get("ROS_DOMAIN_ID", "0")
+            raise FileExistsError(f"another system runs on ROS domain {domain} ({', '.join(found)}): both "
+                                  f"would answer every goal. Stop it, use another ROS_DOMAIN_ID, or --force")
     nodes = start_system(args.mode, args.policy, args.bag_dir, tuner=not args.no_tuner, env=env,
                          compose=args.compose)
     print("bringup: " + ", ".join(f"{n.name} (pid {n.pid})" for n in nodes) +

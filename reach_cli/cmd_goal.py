@@ -14,9 +14,12 @@ import sys
 def add_arguments(p) -> None:
     p.add_argument("x", type=float)
     p.add_argument("y", type=float)
-    p.add_argument("--controller", default="policy", choices=["policy", "nops"])
+    p.add_argument("--controller", default="policy", choices=["policy", "nops"],
+                   help="the node that drives the episode (default: policy)")
     p.add_argument("--topic", action="store_true", help="publish on /goal instead of a Reach goal")
-    p.add_argument("--timeout", type=float, default=120.0)
+    p.add_argument("--timeout", type=float, default=120.0,
+                   help="seconds to wait for the episode's result (default: 120); the Reach goal is "
+                        "cancelled when it runs out, as on Ctrl-C")
 
 
 def describe(r) -> str:
@@ -27,43 +30,64 @@ def describe(r) -> str:
 
 
 def run(args) -> int:
+    """The goal, with every way it can end as a line and an exit code, no traceback: 0 the episode
+    ended (reached or timed out), 1 refused or failed, 124 no result in --timeout (the goal
+    cancelled), 130 Ctrl-C or SIGTERM (the goal cancelled)."""
     import rclpy
 
     from arm_sim import ArmParams
     from arm_sim.simulator import validate_target
-    from reach_cli.ros_client import RosClient
+    from reach_cli.ros_client import RosClient, init_for_command
 
     target, reason = validate_target(ArmParams(), (args.x, args.y))
     if target is None:
         raise ValueError(reason)
-    rclpy.init()
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ValueError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+    init_for_command()
     client = RosClient("adaptive_reach_goal")
     try:
-        if args.topic:
-            # The policy node drives /goal (others, e.g. the tuner, listen too): wait until it is up,
-            # every /goal subscriber has matched and the simulator's results reach this node.
-            if not client.wait(lambda: client._call(client.reach_policy.server_is_ready), 20.0):
-                raise RuntimeError("the policy node is not up (is bringup running?)")
-            client.wait(lambda: client._call(client.node.count_publishers, "/arm/episode_result") > 0, 10.0)
-            n = len(client.results)
-            matched, known, acked = client.publish_goal_to_all(target)
-            print(f"/goal published to {matched} subscriber(s) of {known} known"
-                  f"{', all acknowledged' if acked else ''}", flush=True)
-            if matched < known or not acked:
-                print(f"warning: /goal matched {matched} of {known} subscribers"
-                      f"{'' if acked else ', not all acknowledged'}", file=sys.stderr)
-            if not client.wait(lambda: any(r.controller == "policy" and
-                                           math.isclose(r.target.x, target[0], abs_tol=1e-9)
-                                           for r in client.results[n:]), args.timeout):
-                raise TimeoutError("no episode result for the goal")
-            r = [r for r in client.results[n:] if r.controller == "policy"][-1]
-            print(describe(r))
-            return 0 if r.outcome in ("reached", "timeout") else 1
-        ok, res = client.reach(target, controller=args.controller, timeout=args.timeout)
-        if not ok:
-            raise ValueError(f"the {args.controller} node refused the goal ({res})")
-        print(describe(res.result))
-        return 0
+        return _run(args, client, target)
+    except KeyboardInterrupt:
+        print(f"goal: interrupted{'; the goal was cancelled' if client.cancelled_goal else ''}",
+              file=sys.stderr)
+        return 130
+    except TimeoutError as exc:
+        print(f"goal: {exc}{'; the goal was cancelled' if client.cancelled_goal else ''}", file=sys.stderr)
+        return 124
+    except RuntimeError as exc:
+        print(f"goal: {exc}", file=sys.stderr)
+        return 1
     finally:
         client.close()
         rclpy.try_shutdown()
+
+
+def _run(args, client, target) -> int:
+    if args.topic:
+        # The policy node drives /goal (others, e.g. the tuner, listen too): wait until it is up,
+        # every /goal subscriber has matched and the simulator's results reach this node.
+        if not client.wait(lambda: client._call(client.reach_policy.server_is_ready), 20.0):
+            raise RuntimeError("the policy node is not up (is bringup running?)")
+        client.wait(lambda: client._call(client.node.count_publishers, "/arm/episode_result") > 0, 10.0)
+        n = len(client.results)
+        matched, known, acked = client.publish_goal_to_all(target)
+        print(f"/goal published to {matched} subscriber(s) of {known} known"
+              f"{', all acknowledged' if acked else ''}", flush=True)
+        if matched < known or not acked:
+            print(f"warning: /goal matched {matched} of {known} subscribers"
+                  f"{'' if acked else ', not all acknowledged'}", file=sys.stderr)
+        if not client.wait(lambda: any(r.controller == "policy" and
+                                       math.isclose(r.target.x, target[0], abs_tol=1e-9)
+                                       for r in client.results[n:]), args.timeout):
+            raise TimeoutError("no episode result for the goal")
+        r = [r for r in client.results[n:] if r.controller == "policy"][-1]
+        print(describe(r))
+        return 0 if r.outcome in ("reached", "timeout") else 1
+    if not client.wait_for_simulator(10.0):
+        raise RuntimeError("the arm_sim node is not running (is bringup running?)")
+    ok, res = client.reach(target, controller=args.controller, timeout=args.timeout)
+    if not ok:
+        raise ValueError(f"the {args.controller} node refused the goal ({res})")
+    print(describe(res.result))
+    return 0

@@ -7,15 +7,18 @@ import time
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--count", type=int, default=0, help="stop after this many episodes (0: Ctrl-C)")
+    p.add_argument("--count", type=int, default=0,
+                   help="stop after this many episodes (default: 0, until Ctrl-C or SIGTERM)")
 
 
 def run(args) -> int:
     import rclpy
 
-    from reach_cli.ros_client import RosClient
+    from reach_cli.ros_client import RosClient, init_for_command
 
-    rclpy.init()
+    if args.count < 0:
+        raise ValueError(f"--count must be >= 0 (0: until Ctrl-C), got {args.count}")
+    init_for_command()
     client = RosClient("adaptive_reach_monitor")
     seen_r, seen_p = 0, 0
     print(f"{'time':>8}  {'episode':>7}  {'controller':<11} {'ver':>4}  {'target':>16}  {'J':>9}  outcome", flush=True)
@@ -34,7 +37,10 @@ def run(args) -> int:
                       f"({r.target.x:+.3f}, {r.target.y:+.3f})  {r.cost:+9.5f}  {r.outcome}", flush=True)
             if args.count and seen_r >= args.count:
                 return 0
-    except KeyboardInterrupt:
+            if not client.spinning:
+                print(f"monitor: stopped listening ({client.spin_error or 'the ROS context ended'})")
+                return 1
+    except KeyboardInterrupt:          # Ctrl-C, and SIGTERM (ros_client.Terminated)
         return 0
     finally:
         client.close()

@@ -12,7 +12,7 @@ import time
 
 def add_arguments(p) -> None:
     p.add_argument("bag", help="a bag folder, a .mcap file or a folder of bags")
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (0: no pacing)")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default: 1; 0: no pacing)")
     p.add_argument("--topics", nargs="*", default=None, help="only these topics")
     p.add_argument("--wait", type=float, default=1.0, help="seconds to let subscribers connect first")
 
@@ -59,7 +59,14 @@ def play(node, messages, rate: float = 1.0, wait: float = 1.0) -> int:
 
 
 def run(args) -> int:
+    import math
+
     import rclpy
+
+    if not (math.isfinite(args.rate) and args.rate >= 0):
+        raise ValueError(f"--rate must be a number >= 0 (0: no pacing), got {args.rate}")
+    if not (math.isfinite(args.wait) and 0 <= args.wait <= 3600):
+        raise ValueError(f"--wait must be in [0, 3600] s, got {args.wait}")
 
     messages = raw_messages(args.bag, set(args.topics) if args.topics else None)
     rclpy.init()

@@ -13,8 +13,8 @@ def add_arguments(p) -> None:
     p.add_argument("--method", default="lceps", choices=["lceps", "gceps", "lceps-active"])
     p.add_argument("--policy", default="policies/pi0.npz", help="policy file to start from")
     p.add_argument("--targets", default="B", help="A, B, L, T, W or X,Y")
-    p.add_argument("--iterations", type=int, default=0, help="CEPS iterations (0: use --time-limit)")
-    p.add_argument("--time-limit", type=float, default=0.0, help="tuning wall time in seconds")
+    p.add_argument("--iterations", type=int, default=0, help="CEPS iterations (0: use --time-limit; both 0: 20)")
+    p.add_argument("--time-limit", type=float, default=0.0, help="tuning wall time in seconds (default: 0, none)")
     p.add_argument("--out", required=True, help="tuned policy file")
     p.add_argument("--json", help="cost per iteration with elapsed time, before/after evaluations")
     p.add_argument("--seed", type=int, default=0)
@@ -49,7 +49,24 @@ def run(args) -> int:
     from reach_cli.common import write_json
     from xcsf_policy.policy import XCSFPolicy
 
-    if args.iterations <= 0 and args.time_limit <= 0:
+    import math
+    if args.iterations < 0:
+        raise ValueError(f"--iterations must be >= 0 (0: use --time-limit), got {args.iterations}")
+    if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
+        raise ValueError(f"--time-limit must be a number of seconds >= 0, got {args.time_limit}")
+    for name in ("samples",):
+        v = getattr(args, name)
+        if v is not None and v < 2:
+            raise ValueError(f"--{name} must be >= 2, got {v}")
+    for name in ("sigma2_init", "protected_ratio"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+    if args.elite_fraction is not None and not 0 < args.elite_fraction <= 1:
+        raise ValueError(f"--elite-fraction must be in (0, 1], got {args.elite_fraction}")
+    if not (math.isfinite(args.goal_weight) and args.goal_weight >= 0):
+        raise ValueError(f"--goal-weight must be a number >= 0, got {args.goal_weight}")
+    if args.iterations == 0 and args.time_limit == 0:
         args.iterations = 20
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")

@@ -82,11 +82,18 @@ class NodeProcess:
         self.name = name
         self.cmd = compose_command(composed) if composed else node_command(name, params)
         self.log_path = None
+        self._log_start = 0
         out = subprocess.DEVNULL
         if log_dir is not None:
             Path(log_dir).mkdir(parents=True, exist_ok=True)
             self.log_path = Path(log_dir) / f"{name}.log"
-            out = open(self.log_path, "w", encoding="utf-8")
+            # appended to: a later run never replaces an earlier run's log (log() reads this run's part)
+            out = open(self.log_path, "a", encoding="utf-8")
+            if out.tell():
+                out.write("\n")
+            out.write(f"==== {name} started {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(self.cmd)}\n")
+            out.flush()
+            self._log_start = out.tell()
         self.proc = subprocess.Popen(self.cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
                                      start_new_session=True)
         if out is not subprocess.DEVNULL:
@@ -121,7 +128,12 @@ class NodeProcess:
             self.proc.wait()
 
     def log(self) -> str:
-        return self.log_path.read_text(encoding="utf-8", errors="replace") if self.log_path else ""
+        """What this process wrote to its log (not the earlier runs' part of the file)."""
+        if not self.log_path:
+            return ""
+        with open(self.log_path, "rb") as fh:
+            fh.seek(self._log_start)
+            return fh.read().decode("utf-8", errors="replace")
 
 
 def wait_until(predicate, timeout: float, period: float = 0.01) -> bool:

@@ -77,6 +77,7 @@ class RosClient:
         # spinning therefore take turns on this lock.
         self._call_lock = threading.Lock()
         self._state_event = threading.Event()
+        self.cancelled_goal = False
         self.node.create_subscription(ArmState, "arm/state", self._on_state, convert.STATE_QOS)
         self.node.create_subscription(EpisodeResult, "arm/episode_result", self._on_result, convert.RELIABLE)
         self.node.create_subscription(String, "arm/refused", lambda m: self.refusals.append(m.data),
@@ -93,15 +94,25 @@ class RosClient:
         self.executor = rclpy.executors.SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self._stop = threading.Event()
+        self.spin_error = ""
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     # ---- plumbing ----
     def _spin(self):
-        while not self._stop.is_set():
-            with self._call_lock:
-                self.executor.spin_once(timeout_sec=0.005)
-            time.sleep(0.0002)
+        """Spin until close(); a context shut down under it (a signal handled by rclpy, Ctrl-C) ends
+        the thread quietly: `spinning` turns false and `spin_error` says why."""
+        try:
+            while not self._stop.is_set():
+                with self._call_lock:
+                    self.executor.spin_once(timeout_sec=0.005)
+                time.sleep(0.0002)
+        except Exception as exc:  # noqa: BLE001 - ExternalShutdownException, RCLError of a dead context
+            self.spin_error = f"{type(exc).__name__}: {exc}"
+
+    @property
+    def spinning(self) -> bool:
+        return self._thread.is_alive()
 
     def _call(self, fn, *args, **kwargs):
         with self._call_lock:
@@ -119,8 +130,11 @@ class RosClient:
     def close(self):
         self._stop.set()
         self._thread.join(timeout=5)
-        self.executor.shutdown(timeout_sec=5.0)
-        self.node.destroy_node()
+        try:
+            self.executor.shutdown(timeout_sec=5.0)
+            self.node.destroy_node()
+        except Exception:  # noqa: BLE001 - the context may be shut down already (a signal)
+            pass
 
     @staticmethod
     def wait(predicate: Callable[[], object], timeout: float, period: float = 0.002):
@@ -179,19 +193,44 @@ class RosClient:
 
     # ---- actions and goals ----
     def _send_goal(self, client, goal, feedback, timeout: float, what: str):
-        """Send an action goal and wait for its result; (accepted, result or message)."""
+        """Send an action goal and wait for its result; (accepted, result or message).
+
+        Whatever interrupts the wait (its timeout, Ctrl-C, SIGTERM) cancels the goal first, so no
+        episode or tuning is left running for a client that gave up on it."""
         fut = self._call(client.send_goal_async, goal, feedback_callback=feedback)
-        if not self.wait(fut.done, 20.0):
-            raise TimeoutError(f"{what} goal not answered")
-        handle = fut.result()
-        if not handle.accepted:
-            return False, "goal rejected"
-        return True, wait_for_result(handle, self._call, timeout, what).result
+        try:
+            if not self.wait(fut.done, 20.0):
+                raise TimeoutError(f"{what} goal not answered")
+            handle = fut.result()
+            if not handle.accepted:
+                return False, "goal rejected"
+            return True, wait_for_result(handle, self._call, timeout, what).result
+        except BaseException:
+            self.cancelled_goal = self._cancel(fut)
+            raise
+
+    def _cancel(self, fut, timeout: float = 3.0) -> bool:
+        """Cancel the goal of a send_goal_async Future if it was accepted and is not over; True if
+        the server accepted the cancellation."""
+        try:
+            if not self.wait(fut.done, 1.0) or not self.spinning:
+                return False
+            handle = fut.result()
+            if handle is None or not handle.accepted or handle.status in TERMINAL_STATUS:
+                return False
+            cf = self._call(handle.cancel_goal_async)
+            if not self.wait(cf.done, timeout):
+                return False
+            return bool(cf.result().goals_canceling)
+        except BaseException:  # noqa: BLE001 - best effort while giving up (a second Ctrl-C ends it)
+            return False
 
     def reach(self, target, controller: str = "policy", time_limit: float = 0.0,
               feedback: Optional[Callable] = None, timeout: float = 120.0):
         """Send a Reach goal to the policy or the planner node; returns (accepted, result or message)."""
         client = self.reach_policy if controller == "policy" else self.reach_nops
+        if not (math.isfinite(time_limit) and time_limit >= 0):
+            raise ValueError(f"time_limit {time_limit} s: a finite number of seconds >= 0 (0: T_max)")
         if not client.wait_for_server(timeout_sec=20.0):
             raise TimeoutError(f"no {controller} Reach action server")
         goal = self.types["Reach"].Goal()
@@ -253,3 +292,23 @@ class RosClient:
         self.publish_goal(target, frame)
         acked = bool(self.goal_pub.wait_for_all_acked(Duration(seconds=5.0)))
         return matched, known, acked
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread as Ctrl-C's KeyboardInterrupt is (the same clean exit)."""
+
+
+def init_for_command():
+    """rclpy.init for a command-line client: the signals stay Python's (rclpy's own handlers shut the
+    context down under the spinning thread, which then printed a traceback and left the command
+    running), and SIGTERM raises Terminated in the main thread, as Ctrl-C raises KeyboardInterrupt."""
+    import signal
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    def on_term(signum, frame):
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, on_term)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)

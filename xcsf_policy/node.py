@@ -6,6 +6,15 @@ the episode is answered with the policy's command.  /policy/parameters (PolicyPa
 weights atomically between control steps and bumps the version every MuscleCommand carries; the service
 `/xcsf_policy/save` (SavePolicy) saves the running policy.  The current version is published latched
 on /policy/version (std_msgs/UInt32).
+
+This node is the one authority on the running version.  An update is refused (with the reason, in
+the log) unless its version is newer than the running one by at most MAX_VERSION_JUMP (a version
+near 2^32 would otherwise end every later update) and every weight is finite with |w| <=
+MAX_ABS_WEIGHT (trained policies stay below ~25; a weight of 1e300 made every episode run to its time
+limit).  Saves go to save_dir: a relative path is taken there (folders are created inside it only);
+outside it only a new .npz file in an existing folder is written; a name not ending in .npz, or an
+existing file that is not a policy, is refused; the default name policy_vNNNN.npz gets a -2, -3, ...
+suffix rather than replacing another policy of that version.
 """
 
 from __future__ import annotations
@@ -26,6 +35,47 @@ from arm_sim.reach_server import ReachServer
 
 from .policy import PolicyFileError, XCSFPolicy
 from .runtime import PolicyRuntime
+
+
+#: Largest |weight| an update may carry (the shipped policies' largest is ~21).
+MAX_ABS_WEIGHT = 1e4
+#: Largest step from the running version an update may take.
+MAX_VERSION_JUMP = 1_000_000
+
+
+def check_update_bounds(version: int, running: int, theta=None, values=None) -> str:
+    """Why an update of this version and these weights is refused against the running version ("" if
+    it is not): the bounds every node applies (the tuner checks them before publishing)."""
+    if version <= running:
+        return f"version {version} is not newer than the running {running}"
+    if version - running > MAX_VERSION_JUMP:
+        return (f"version {version} jumps {version - running} past the running {running} "
+                f"(at most {MAX_VERSION_JUMP})")
+    for name, w in (("theta", theta), ("values", values)):
+        if w is None or np.size(w) == 0:
+            continue
+        w = np.asarray(w, dtype=float)
+        if not np.all(np.isfinite(w)):
+            return f"{name} holds NaN or inf"
+        big = float(np.max(np.abs(w)))
+        if big > MAX_ABS_WEIGHT:
+            return f"{name} holds a weight of magnitude {big:.3g} (at most {MAX_ABS_WEIGHT:g})"
+    return ""
+
+
+def highest_saved_version(folder) -> int:
+    """The highest N of the policy_vNNNN*.npz files in folder (0 if none)."""
+    import re
+    best = 0
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return 0
+    for name in names:
+        m = re.fullmatch(r"policy_v(\d+)(?:-\d+)?\.npz", name)
+        if m:
+            best = max(best, int(m.group(1)))
+    return best
 
 
 def default_policy_path() -> str:
@@ -68,6 +118,12 @@ class XCSFPolicyNode(Node):
         return self.runtime.command(state["q"], state["qd"], state["target"])
 
     def parameters_callback(self, msg: PolicyParameters):
+        reason = check_update_bounds(int(msg.policy_version), self.runtime.version,
+                                     theta=None if msg.sparse else msg.theta,
+                                     values=msg.values if msg.sparse else None)
+        if reason:
+            self.get_logger().warning(f"PolicyParameters refused: {reason}")
+            return
         ok, reason = self.runtime.stage(msg.policy_version, msg.base_version, msg.sparse,
                                         np.asarray(msg.theta), np.asarray(msg.indices),
                                         np.asarray(msg.values))
@@ -79,17 +135,54 @@ class XCSFPolicyNode(Node):
             self.version_pub.publish(UInt32(data=self.runtime.version))
 
     def save_callback(self, request, response):
-        path = request.path or str(Path(self.get_parameter("save_dir").value) /
-                                   f"policy_v{self.runtime.version:04d}.npz")
+        path, reason = self.save_path(request.path)
+        if path is None:
+            response.success, response.message = False, f"refused: {reason}"
+            self.get_logger().warning(f"save refused: {reason}")
+            return response
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)    # inside save_dir (save_path checked)
             saved = self.runtime.save(path)
         except OSError as exc:
-            response.success, response.message = False, str(exc)
+            response.success, response.message = False, f"{type(exc).__name__}: {exc}"
             return response
         response.success, response.path = True, str(saved)
         response.policy_version = self.runtime.version
         response.message = f"saved version {self.runtime.version}"
         return response
+
+    def save_path(self, requested: str):
+        """(where a save request writes, "") or (None, why it is refused)."""
+        root = Path(self.get_parameter("save_dir").value or ".").expanduser().resolve()
+        if not requested:
+            base = f"policy_v{self.runtime.version:04d}"
+            path, n = root / f"{base}.npz", 2
+            while path.exists():
+                path, n = root / f"{base}-{n}.npz", n + 1
+            return path, ""
+        if "\x00" in requested or len(requested) > 4096:
+            return None, "not a usable path"
+        req = Path(requested).expanduser()
+        path = (req if req.is_absolute() else root / req).resolve()
+        if path.suffix != ".npz":
+            return None, f"{requested!r}: a policy file's name ends in .npz"
+        if path.is_dir():
+            return None, f"{requested!r} is a folder"
+        if path != root and root not in path.parents:
+            if not req.is_absolute():
+                return None, f"{requested!r} is outside save_dir ({root})"
+            # outside save_dir: only a new file, given by its absolute path, in a folder that exists
+            if path.exists() or path.is_symlink():
+                return None, f"{requested!r} exists and is outside save_dir ({root}): never replaced"
+            if not path.parent.is_dir():
+                return None, f"{path.parent} does not exist (folders are created inside save_dir only)"
+            return path, ""
+        if path.exists():
+            try:
+                XCSFPolicy.load(path)
+            except PolicyFileError:
+                return None, f"{requested!r} exists and is not a policy file: it is never replaced"
+        return path, ""
 
 
 def main(args=None):
