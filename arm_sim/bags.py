@@ -539,13 +539,17 @@ def find_bag_files(path: str | os.PathLike) -> list[Path]:
     if not str(path):
         raise FileNotFoundError("no bag path given (the episode was not recorded)")
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no bag at {path}")
+    try:
+        exists = path.exists()
+    except OSError as exc:          # a name too long, a path through a file, ...
+        raise FileNotFoundError(f"no bag at {str(path)[:200]} ({exc.strerror or exc})") from None
+    if not exists:
+        raise FileNotFoundError(f"no bag at {str(path)[:200]}")
     if path.is_file():
         if path.suffix != ".mcap":
             raise BagError(f"{path}: not an MCAP file (expected a .mcap file or a rosbag2 folder)")
         return [path]
-    files = sorted(path.rglob("*.mcap"))
+    files = _mcap_files_below(path)
     if not files:
         raise BagError(f"{path}: no .mcap files inside (is this a rosbag2 MCAP folder?)")
     return files
@@ -592,6 +596,22 @@ def _chunk_problem(chunk) -> str:
     elif chunk.compression == "" and len(chunk.data) != chunk.uncompressed_size:
         return f"holds {len(chunk.data)} bytes, declares {chunk.uncompressed_size}"
     return ""
+
+
+#: How deep below a folder find_bag_files looks (a bag folder, a folder of bag folders, one more level).
+BAG_SEARCH_DEPTH = 3
+
+
+def _mcap_files_below(root: Path) -> list[Path]:
+    """The .mcap files at most BAG_SEARCH_DEPTH folders below root, hidden folders skipped (sorted):
+    `bag info .` in a checkout or `bag info /` no longer walks a whole tree (.venv, /usr)."""
+    out = []
+    base = len(root.parts)
+    for folder, dirs, names in os.walk(root):
+        depth = len(Path(folder).parts) - base
+        dirs[:] = [] if depth >= BAG_SEARCH_DEPTH else [d for d in dirs if not d.startswith(".")]
+        out += [Path(folder) / n for n in names if n.endswith(".mcap")]
+    return sorted(out)
 
 
 def _iter_records(fh, size: int):

@@ -106,11 +106,11 @@ class ArmSimNode(Node):
     # ---- callbacks ----
     def reset_callback(self, request, response):
         target = convert.point_xy(request.target)
-        if not np.all(np.isfinite(target)) and not np.all(np.isnan(target)):
-            # NaN, NaN is the plain reset (no episode); inf or one NaN is a target gone wrong
+        if not np.isnan(target[0]) and not np.all(np.isfinite(target)):
+            # a NaN x is the plain reset (no episode, ResetArm.srv); inf or a NaN y is a target gone wrong
             response.success = False
             response.message = (f"target ({target[0]}, {target[1]}) is not a point: two finite "
-                                f"coordinates for an episode, or NaN, NaN for a reset without one")
+                                f"coordinates for an episode, or a NaN x for a reset without one")
             self.get_logger().warning(f"reset refused: {response.message}")
             return response
         start_q = None if request.use_default_start else np.asarray(request.q, dtype=float)

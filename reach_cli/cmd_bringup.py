@@ -119,9 +119,8 @@ def run(args) -> int:
 
     from reach_cli.processes import loopback_env
 
-    import math
-    if not (math.isfinite(args.duration) and args.duration >= 0):
-        raise ValueError(f"--duration must be a number of seconds >= 0 (0: until Ctrl-C), got {args.duration}")
+    from reach_cli.checks import number
+    number("--duration", args.duration, 0, meaning="seconds, 0: until Ctrl-C")
     env = loopback_env() if args.loopback else None
     if not args.force:
         found = running_systems(env)

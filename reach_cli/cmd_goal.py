@@ -42,8 +42,8 @@ def run(args) -> int:
     target, reason = validate_target(ArmParams(), (args.x, args.y))
     if target is None:
         raise ValueError(reason)
-    if not (math.isfinite(args.timeout) and args.timeout > 0):
-        raise ValueError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+    from reach_cli.checks import number
+    number("--timeout", args.timeout, 0, low_open=True, meaning="seconds")
     init_for_command()
     client = RosClient("adaptive_reach_goal")
     try:

@@ -16,8 +16,8 @@ def run(args) -> int:
 
     from reach_cli.ros_client import RosClient, init_for_command
 
-    if args.count < 0:
-        raise ValueError(f"--count must be >= 0 (0: until Ctrl-C), got {args.count}")
+    from reach_cli.checks import number
+    number("--count", args.count, 0, integer=True, meaning="0: until Ctrl-C")
     init_for_command()
     client = RosClient("adaptive_reach_monitor")
     seen_r, seen_p = 0, 0

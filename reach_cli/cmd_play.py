@@ -59,14 +59,11 @@ def play(node, messages, rate: float = 1.0, wait: float = 1.0) -> int:
 
 
 def run(args) -> int:
-    import math
-
     import rclpy
 
-    if not (math.isfinite(args.rate) and args.rate >= 0):
-        raise ValueError(f"--rate must be a number >= 0 (0: no pacing), got {args.rate}")
-    if not (math.isfinite(args.wait) and 0 <= args.wait <= 3600):
-        raise ValueError(f"--wait must be in [0, 3600] s, got {args.wait}")
+    from reach_cli.checks import number
+    number("--rate", args.rate, 0, meaning="0: no pacing")
+    number("--wait", args.wait, 0, 3600, meaning="seconds")
 
     messages = raw_messages(args.bag, set(args.topics) if args.topics else None)
     rclpy.init()

@@ -54,14 +54,12 @@ def run(args) -> int:
         raise FileExistsError(f"{out} exists already; give another --out or --force to replace it")
     if out.suffix != ".npz":
         raise ValueError(f"--out {out}: a policy file ends in .npz")
+    from reach_cli.checks import number
     for name in ("iterations", "population", "jobs", "max_states"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
-    if args.dagger < 0:
-        raise ValueError(f"--dagger must be >= 0, got {args.dagger}")
-    if args.error_gain is not None and not (np.isfinite(args.error_gain) and args.error_gain > 0):
-        raise ValueError(f"--error-gain must be a positive number, got {args.error_gain}")
+        number(f"--{name.replace('_', '-')}", getattr(args, name), 1, integer=True)
+    number("--dagger", args.dagger, 0, integer=True)
+    number("--seed", args.seed, 0, integer=True)
+    number("--error-gain", args.error_gain, 0, low_open=True)
     episodes = []
     for folder in args.bags:   # finished demonstrations and relabelled states (DAgger's bags)
         # a damaged episode (a chunk failed its CRC, states missing) is refused, never learnt from

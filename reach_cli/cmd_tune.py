@@ -49,27 +49,17 @@ def run(args) -> int:
     from reach_cli.common import write_json
     from xcsf_policy.policy import XCSFPolicy
 
-    import math
-    if args.iterations < 0:
-        raise ValueError(f"--iterations must be >= 0 (0: use --time-limit), got {args.iterations}")
-    if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
-        raise ValueError(f"--time-limit must be a number of seconds >= 0, got {args.time_limit}")
-    for name in ("samples",):
-        v = getattr(args, name)
-        if v is not None and v < 2:
-            raise ValueError(f"--{name} must be >= 2, got {v}")
-    for name in ("sigma2_init", "protected_ratio"):
-        v = getattr(args, name)
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
-    if args.elite_fraction is not None and not 0 < args.elite_fraction <= 1:
-        raise ValueError(f"--elite-fraction must be in (0, 1], got {args.elite_fraction}")
-    if not (math.isfinite(args.goal_weight) and args.goal_weight >= 0):
-        raise ValueError(f"--goal-weight must be a number >= 0, got {args.goal_weight}")
+    from reach_cli.checks import number
+    number("--iterations", args.iterations, 0, integer=True, meaning="0: use --time-limit")
+    number("--time-limit", args.time_limit, 0, meaning="seconds, 0: none")
+    number("--samples", args.samples, 2, integer=True)
+    number("--sigma2-init", args.sigma2_init, 0, low_open=True)
+    number("--elite-fraction", args.elite_fraction, 0, 1, low_open=True)
+    number("--goal-weight", args.goal_weight, 0)
+    number("--protected-ratio", args.protected_ratio, 0, low_open=True)
+    number("--threads", args.threads, 1, integer=True)
     if args.iterations == 0 and args.time_limit == 0:
         args.iterations = 20
-    if args.threads is not None and args.threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     policy = XCSFPolicy.load(args.policy)
     p = policy.params
     name, targets = parse_targets(p, args.targets)

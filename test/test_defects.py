@@ -326,7 +326,8 @@ def test_out_of_range_reach_adapt_and_reset_values_are_refused(ros_context, tmp_
         for limit, ok in ((-5.0, False), (math.nan, False), (math.inf, False), (0.0, True), (3.0, True)):
             g = Adapt.Goal(target=convert.point(L0), time_limit=limit, iterations=0)
             assert (tuner.adapt_goal_callback(g) == GoalResponse.ACCEPT) == ok, limit
-        for target, ok in (((math.inf, 0.4), False), ((0.0, -math.inf), False), ((math.nan, 0.4), False),
+        for target, ok in (((math.inf, 0.4), False), ((0.0, -math.inf), False), ((0.2, math.nan), False),
+                           ((math.nan, 0.4), True),
                            ((math.nan, math.nan), True), (tuple(L0), True)):
             req = ResetArm.Request(use_default_start=True, target=convert.point(target))
             r = sim.reset_callback(req, ResetArm.Response())
