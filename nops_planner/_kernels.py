@@ -14,6 +14,9 @@ settings at the F_* / S_* indices.  ``n_pad`` is the horizon of the reference's 
 gradient criterion averages over the padded horizon, so passing it keeps the two decisions equal.
 The line search tries the step sizes in order and stops at the first accepted one (the reference
 evaluates them together and keeps the first accepted: the same choice, fewer rollouts).
+Every kernel releases the GIL (nogil): the realtime planner's re-plan runs in a worker thread while
+the control thread waits for it with a deadline, and a kernel holding the GIL would hold that thread
+past its deadline.
 """
 
 import math
@@ -46,7 +49,7 @@ _QP_STEPS = 0.5 ** np.arange(12)
 # ---------------------------------------------------------------------------------------------------
 # Dynamics and Jacobians
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline='always')
 def step(pp, G, substeps, x, u, out):
     """out (4,) = control_step of x (4,) under u (6,) (clipped to [0, 1]), as _control_step_single."""
     k1, k2, k3 = pp[P_K1], pp[P_K2], pp[P_K3]
@@ -85,7 +88,7 @@ def step(pp, G, substeps, x, u, out):
     out[3] = w2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline='always')
 def linearize(pp, G, substeps, x, u, fx, fu):
     """Exact Jacobians fx (4, 4) and fu (4, 6) of step at (x, u) (arm_model.linearize_analytic):
     the substeps' Jacobians chained; a joint at its stop has its angle and velocity rows zeroed.
@@ -180,14 +183,14 @@ def linearize(pp, G, substeps, x, u, fx, fu):
             fu[i, j] = ja * G[j, 0] + jb * G[j, 1]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def linearize_batch(pp, G, substeps, X, U, fx, fu):
     """fx (B, 4, 4), fu (B, 4, 6) of step at every row of X (B, 4), U (B, 6)."""
     for b in range(X.shape[0]):
         linearize(pp, G, substeps, X[b], U[b], fx[b], fu[b])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def step_batch(pp, G, substeps, X, U, out):
     """out (B, 4) = step of every row of X (B, 4) under U (B, 6)."""
     for b in range(X.shape[0]):
@@ -197,8 +200,8 @@ def step_batch(pp, G, substeps, X, U, out):
 # ---------------------------------------------------------------------------------------------------
 # Box QP
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _solve_free(H, b, free, nrhs, sol, idx, A, R):
+@njit(cache=True, nogil=True)
+def _solve_free_lu(H, b, free, nrhs, sol, idx, A, R):
     """sol[free] = H_ff^-1 b_f (Gaussian elimination, partial pivoting), sol[~free] = b (H_f is the
     identity there, as in ilqr.box_qp); a numerically singular H_ff gets ilqr's relative jitter.
     idx (6,) int, A (6, 6), R (6, nrhs): work space."""
@@ -264,7 +267,49 @@ def _solve_free(H, b, free, nrhs, sol, idx, A, R):
             sol[idx[i], c] = R[i, c]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline='always')
+def _solve_free(H, b, free, nrhs, sol, idx, A, R):
+    """sol[free] = H_ff^-1 b_f, sol[~free] = b (H_f is the identity there, as in ilqr.box_qp), by
+    Cholesky (H is symmetric positive definite); Gaussian elimination with partial pivoting and
+    ilqr's relative jitter if Cholesky fails.  idx (6,) int, A (6, 6), R (6, nrhs): work space."""
+    nf = 0
+    for i in range(NU):
+        if free[i]:
+            idx[nf] = i
+            nf += 1
+        else:
+            for c in range(nrhs):
+                sol[i, c] = b[i, c]
+    if nf == 0:
+        return
+    for i in range(nf):
+        for j in range(i + 1):
+            s = H[idx[i], idx[j]]
+            for l in range(j):
+                s -= A[i, l] * A[j, l]
+            if j == i:
+                if not s > 0.0:
+                    _solve_free_lu(H, b, free, nrhs, sol, idx, A, R)
+                    return
+                A[i, i] = math.sqrt(s)
+            else:
+                A[i, j] = s / A[j, j]
+    for c in range(nrhs):
+        for i in range(nf):
+            s = b[idx[i], c]
+            for l in range(i):
+                s -= A[i, l] * R[l, c]
+            R[i, c] = s / A[i, i]
+        for i in range(nf - 1, -1, -1):
+            s = R[i, c]
+            for l in range(i + 1, nf):
+                s -= A[l, i] * R[l, c]
+            R[i, c] = s / A[i, i]
+        for i in range(nf):
+            sol[idx[i], c] = R[i, c]
+
+
+@njit(cache=True, nogil=True, inline='always')
 def box_qp(H, g, lower, upper, x0, rhs, max_iterations, tol, x, gain, wf, wb, ws, wi):
     """min 0.5 x'Hx + g'x on lower <= x <= upper by projected Newton (ilqr.box_qp for one problem).
 
@@ -359,13 +404,13 @@ def box_qp(H, g, lower, upper, x0, rhs, max_iterations, tol, x, gain, wf, wb, ws
 # ---------------------------------------------------------------------------------------------------
 # Cost of the inner problem (inner.ReachProblem)
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline='always')
 def _violation(q, lo, hi):
     """Signed distance of q outside [lo, hi] (negative below, zero inside)."""
     return min(q - lo, 0.0) + max(q - hi, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def trajectory_cost(X, U, N, wu, qlo, qhi, bw, xt, hs, mult, pen):
     """Scaled effort + joint-range penalty + augmented-Lagrangian terminal term of (X, U)."""
     effort = 0.0
@@ -388,7 +433,7 @@ def trajectory_cost(X, U, N, wu, qlo, qhi, bw, xt, hs, mult, pen):
     return effort + bw * bar + lin + 0.5 * pen * quad
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rollout(pp, G, substeps, x0, U, N, X):
     X[0, :] = x0
     for k in range(N):
@@ -398,7 +443,7 @@ def _rollout(pp, G, substeps, x0, U, N, X):
 # ---------------------------------------------------------------------------------------------------
 # iLQR
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def backward_pass(fx, fu, X, U, N, wu, qlo, qhi, bw, xt, hs, mult, pen, reg, k_warm,
                   qp_max_iterations, qp_tol, k_out, K_out):
     """Riccati-like sweep with a box QP per step (ilqr._backward_pass); writes k (N, 6), K (N, 6, 4);
@@ -447,13 +492,14 @@ def backward_pass(fx, fu, X, U, N, wu, qlo, qhi, bw, xt, hs, mult, pen, reg, k_w
                 for l in range(NX):
                     s += Vxx[i, l] * F[l, j]
                 VF[i, j] = s
-        # Q = laug + F' [Vxx F | Vx]
+        # Q = laug + F' [Vxx F | Vx] (F' Vxx F is symmetric: the upper triangle, mirrored)
         for i in range(ND):
-            for j in range(ND):
+            for j in range(i, ND):
                 s = 0.0
                 for l in range(NX):
                     s += F[l, i] * VF[l, j]
                 Q[i, j] = s
+                Q[j, i] = s
             s = 0.0
             for l in range(NX):
                 s += F[l, i] * Vx[l]
@@ -472,17 +518,22 @@ def backward_pass(fx, fu, X, U, N, wu, qlo, qhi, bw, xt, hs, mult, pen, reg, k_w
         # Regularised Q_uu, Q_ux: + mu [f_u'f_x | f_u'f_u].
         for i in range(NU):
             g[i] = Q[NX + i, ND]
-            for j in range(ND):
-                s = 0.0
-                for l in range(NX):
-                    s += F[l, NX + i] * F[l, j]
-                r = Q[NX + i, j] + reg * s
-                if j < NX:
-                    Hux[i, j] = r
-                else:
-                    H[i, j - NX] = r
+            for j in range(NX):
+                Hux[i, j] = Q[NX + i, j]
+            for j in range(NU):
+                H[i, j] = Q[NX + i, NX + j]
             lower[i] = -U[t, i]
             upper[i] = 1.0 - U[t, i]
+        if reg != 0.0:
+            for i in range(NU):
+                for j in range(ND):
+                    s = 0.0
+                    for l in range(NX):
+                        s += F[l, NX + i] * F[l, j]
+                    if j < NX:
+                        Hux[i, j] += reg * s
+                    else:
+                        H[i, j - NX] += reg * s
         box_qp(H, g, lower, upper, k_warm[t], Hux, qp_max_iterations, qp_tol, kx, gain, wf, wbool,
                ws, wi)
         for i in range(NU):
@@ -525,7 +576,7 @@ def backward_pass(fx, fu, X, U, N, wu, qlo, qhi, bw, xt, hs, mult, pen, reg, k_w
     return dV1, dV2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _forward(pp, G, substeps, X, U, k, K, alpha, N, Xn, Un):
     """Roll out u = U + alpha k + K (x - X), clipped to [0, 1]."""
     Xn[0, :] = X[0]
@@ -542,7 +593,7 @@ def _forward(pp, G, substeps, X, U, k, K, alpha, N, Xn, Un):
         step(pp, G, substeps, Xn[t], Un[t], Xn[t + 1])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ilqr(pp, G, fs, si, alphas, x0, N, n_pad, wu, qlo, qhi, xt, hs, mult, pen, max_iterations,
          reg0, X, U, k_ff, K_fb, out):
     """Control-limited iLQR on one inner problem (ilqr.ilqr for one row).
@@ -629,7 +680,7 @@ def ilqr(pp, G, fs, si, alphas, x0, N, n_pad, wu, qlo, qhi, xt, hs, mult, pen, m
     out[3] = reg
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_al(pp, G, fs, si, alphas, x0, N, n_pad, wu, qlo, qhi, xt, hs, mult, pen, X, U, K, info):
     """The inner problem by iLQR on the augmented Lagrangian (ilqr.solve_augmented_lagrangian for one
     problem).  U (N, 6) initial controls and result, X (N+1, 4), K (N, 6, 4) written; mult (4,) and
@@ -675,7 +726,7 @@ def solve_al(pp, G, fs, si, alphas, x0, N, n_pad, wu, qlo, qhi, xt, hs, mult, pe
 # ---------------------------------------------------------------------------------------------------
 # Plan summary (inner.solve_fixed_duration's task costs)
 # ---------------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline='always')
 def _hand(pp, x):
     """(x, y, vx, vy) of the hand at planner state x (plant.hand_kinematics_single)."""
     l1, l2 = pp[P_L1], pp[P_L2]
@@ -687,7 +738,7 @@ def _hand(pp, x):
             -l1 * s1 * w1 - l2 * s12 * w12, l1 * c1 * w1 + l2 * c12 * w12)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline='always')
 def in_goal(pp, x, tx, ty):
     """True if planner state x (4,) is in the goal set of target (tx, ty) (arm_sim.task.in_goal)."""
     hx, hy, vx, vy = _hand(pp, x)
@@ -696,7 +747,7 @@ def in_goal(pp, x, tx, ty):
     return (dx * dx + dy * dy <= pp[P_GOAL_R] ** 2) and (vx * vx + vy * vy <= pp[P_GOAL_V] ** 2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def summarize(pp, X, U, N, tx, ty, out):
     """Task costs of a plan: out = (effort E(N), reached, distance, speed, reach step K or 0,
     J_plan, J_episode) (inner.InnerResult)."""

@@ -5,7 +5,8 @@ each /arm/state of the episode is answered with the planner's command (re-planne
 feedback every control step; cancellation between steps; the result is the simulator's EpisodeResult
 (the episode is recorded by the simulator like every other).  With `mode` lockstep the loop is
 deterministic and gives the in-process planner's J; with realtime a re-plan that misses the control
-deadline is replaced by the last plan's next command and counted (result.missed_deadlines).
+deadline is replaced by the last plan's next command and counted (result.missed_deadlines); the
+fresh and stale command counts of each episode are logged (and kept in ``last_counts``).
 Planner settings are declared as ROS parameters with the prefix `nops.`.
 """
 
@@ -48,6 +49,7 @@ class NOPSPlannerNode(Node):
         settings = convert.dataclass_from_parameters(self, NOPSSettings, prefix="nops.")
         self.planner = NOPSPlanner(self.params, settings)
         self.mode = self.get_parameter("mode").value
+        self.last_counts = (0, 0)        # realtime: (fresh, stale) commands of the last episode
         if self.mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {self.mode!r}")
         self.deadline_planner = (DeadlinePlanner(self.planner, float(self.get_parameter("deadline").value))
@@ -70,9 +72,11 @@ class NOPSPlannerNode(Node):
         return self.planner.command(s)
 
     def result_done(self, msg) -> None:
-        if self.deadline_planner is not None and self.deadline_planner.misses:
-            self.get_logger().info(f"episode {msg.episode_id}: {self.deadline_planner.misses} re-plans "
-                                   f"missed the {self.deadline_planner.deadline * 1e3:.0f} ms deadline")
+        dp = self.deadline_planner
+        if dp is not None:
+            self.last_counts = (dp.fresh, dp.stale)
+            self.get_logger().info(f"episode {msg.episode_id}: {dp.fresh} commands from a fresh plan, "
+                                   f"{dp.stale} stale (the {dp.deadline * 1e3:.0f} ms deadline missed)")
 
     def finalize(self, msg) -> None:
         """Count the re-plans that missed their deadline in the Reach result."""

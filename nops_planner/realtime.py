@@ -4,7 +4,10 @@ No ROS here.  In lockstep the planner node simply calls NOPSPlanner.command for 
 realtime a re-plan can take longer than a control period, so DeadlinePlanner.command(state, step) waits
 for the re-plan at most `deadline` seconds; if it is not ready, the last finished plan's next command
 (its feed-forward plus feedback term at the state reached) is returned and a miss is counted, while the
-re-plan goes on and its plan is used from the next step on.
+re-plan goes on and its plan is used from the next step on.  ``fresh`` counts the commands answered
+by a re-plan made from that very state within the deadline, ``misses`` (also ``stale``) the others.
+The compiled planner's kernels release the GIL, so the waiting thread wakes at its deadline even
+while a re-plan is computing.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class DeadlinePlanner:
         self.planner = planner
         self.deadline = float(deadline)
         self.misses = 0
+        self.fresh = 0
         self._pool = cf.ThreadPoolExecutor(max_workers=1)
         self._future: Optional[cf.Future] = None
         self._lock = threading.Lock()
@@ -43,8 +47,14 @@ class DeadlinePlanner:
         p = self.planner.params
         self.planner.reset(target, start=start if start is not None else start_state(p, 1))
         self.misses = 0
+        self.fresh = 0
         self._plan = None
         self._last_step = -1
+
+    @property
+    def stale(self) -> int:
+        """Commands of this episode not answered by a fresh plan in time (= misses)."""
+        return self.misses
 
     def _compute(self, state: PlantState, step: int) -> np.ndarray:
         skipped = step - self._last_step - 1
@@ -63,11 +73,17 @@ class DeadlinePlanner:
         return self.planner.plan
 
     def command(self, state: PlantState, step: int) -> np.ndarray:
-        if self._future is None:
+        own = self._future is None
+        if own:
             self._future = self._pool.submit(self._compute, state.copy(), int(step))
         try:
             u = self._future.result(timeout=self.deadline)
             self._future = None
+            if not own:
+                # A late re-plan from an earlier state: its command is stale for this one.
+                self.misses += 1
+                return self.fallback(state, step)
+            self.fresh += 1
             return u
         except cf.TimeoutError:
             self.misses += 1

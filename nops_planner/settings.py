@@ -35,7 +35,7 @@ class NOPSSettings(SettingsMixin):
                                   "rad", 0.0, 0.5)
     barrier_weight: float = setting(1e5, "weight of the quadratic penalty on leaving the allowed joint "
                                     "range, per rad^2 per step", "1/rad^2", 0.0, 1e12)
-    backend: str = setting("numpy", "inner-solver implementation: 'compiled' (numba kernels, "
+    backend: str = setting("compiled", "inner-solver implementation: 'compiled' (numba kernels, "
                            "linear muscle law with analytic derivatives; other cases use numpy) or "
                            "'numpy' (the reference implementation)", choices=("compiled", "numpy"))
     derivatives: str = setting("auto", "dynamics Jacobians: 'analytic' (linear law only), 'fd' "

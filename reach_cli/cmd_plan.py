@@ -10,6 +10,8 @@ def add_arguments(p) -> None:
     p.add_argument("y", type=float, help="target y (m)")
     p.add_argument("--json", help="write the episode (commands, hand path, parameters) here")
     p.add_argument("--replan-every", type=int, default=None, help="re-plan every N control steps")
+    p.add_argument("--backend", choices=("compiled", "numpy"), default=None,
+                   help="inner solver: compiled (numba, the default) or numpy (the reference)")
 
 
 def run(args) -> int:
@@ -20,7 +22,12 @@ def run(args) -> int:
 
     p = ArmParams()
     target = check_targets(p, np.array([args.x, args.y]))[0]
-    settings = NOPSSettings() if args.replan_every is None else NOPSSettings(replan_every=args.replan_every)
+    overrides = {}
+    if args.replan_every is not None:
+        overrides["replan_every"] = args.replan_every
+    if args.backend is not None:
+        overrides["backend"] = args.backend
+    settings = NOPSSettings(**overrides)
     res = NOPSPlanner(p, settings).run(target)
     print(f"NOPS to ({target[0]:.3f}, {target[1]:.3f}): J={res.J:+.6f}  reached={res.reached} "
           f"(step {res.reach_step})  duration={res.duration:.2f} s  effort={res.effort:.4g}  "

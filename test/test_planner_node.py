@@ -1,5 +1,6 @@
 """The planner node over DDS on loopback: Reach to A through the simulator in lockstep equals the
-in-process planner; unreachable and NaN goals are refused."""
+in-process planner; unreachable and NaN goals are refused; in realtime at 100 Hz it reaches an L
+target with fresh plans."""
 
 import math
 
@@ -55,24 +56,30 @@ def test_unreachable_or_nan_goal_refused(system, target):
     assert sim.sim.episode_id == 0
 
 
-def test_realtime_planner_counts_missed_deadlines_and_still_drives_the_episode(ros_context, tmp_path):
+def test_realtime_planner_reaches_an_L_target_with_fresh_plans(ros_context, tmp_path):
+    # Realtime at 100 Hz: each state is answered by a re-plan from it within the deadline, else by
+    # the last plan's next command (counted stale).  The compiled re-plans take a few ms, so most
+    # commands are fresh; a loaded machine may still miss some deadlines (the rate goal is the
+    # benchmark's, not this test's).
     from rclpy.parameter import Parameter
     from nops_planner.node import NOPSPlannerNode
     from reach_cli.ros_client import RosClient
     sim = make_sim(tmp_path, mode="realtime")
-    planner = NOPSPlannerNode(parameter_overrides=[Parameter("mode", value="realtime"),
-                                                   Parameter("deadline", value=0.006)])
+    planner = NOPSPlannerNode(parameter_overrides=[Parameter("mode", value="realtime")])
     spin = Spinner(sim, planner)
     client = RosClient("test_realtime_client")
     try:
         assert client.wait_for_simulator(10.0)
-        ok, res = client.reach(make_target_sets()["A"], controller="nops", timeout=60.0)
+        target = make_target_sets()["L"][1]
+        ok, res = client.reach(target, controller="nops", timeout=60.0)
         assert ok, res
         r = res.result
-        assert r.outcome in ("reached", "timeout") and r.steps > 0
-        assert r.missed_deadlines > 0      # re-plans take longer than a 10 ms period
-        print(f"realtime NOPS to A: {r.outcome} in {r.steps} steps, J={r.cost:+.5f}, "
-              f"{r.missed_deadlines} missed deadlines")
+        fresh, stale = planner.last_counts
+        print(f"realtime NOPS to L[1]: {r.outcome} in {r.steps} steps, J={r.cost:+.5f}, "
+              f"{fresh} fresh, {stale} stale, {r.missed_deadlines} missed deadlines")
+        assert r.outcome == "reached" and r.reached
+        assert fresh + stale > 0 and fresh > stale
+        assert r.missed_deadlines >= stale        # the planner's stale commands are counted
     finally:
         client.close()
         spin.stop()
