@@ -328,6 +328,9 @@ class NOPSPlanner:
                 self._search(x, remaining)
             elif ep.since >= s.replan_every:
                 self._replan(x, remaining)
+                if (s.zero_when_unprofitable and s.research_when_unprofitable
+                        and ep.plan.objective > 0.0):
+                    self._search(x, remaining)
             plan = ep.plan
             if s.zero_when_unprofitable and plan.objective > 0.0:
                 # Reaching costs more than it pays: do nothing now and search again next step.

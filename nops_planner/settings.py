@@ -93,6 +93,12 @@ class NOPSSettings(SettingsMixin):
                                   "", 0, 100)
     coast_check: bool = setting(True, "send zero commands when coasting one step lands in the goal "
                                 "set (exactly optimal there)")
+    research_when_unprofitable: bool = setting(True, "when a warm re-plan finds no plan with a "
+                                               "negative task cost, search all durations again "
+                                               "from the state before sending zero commands (a "
+                                               "re-plan stopped after a few iterations can miss "
+                                               "a plan that still pays); False: the original "
+                                               "closed loop")
     zero_when_unprofitable: bool = setting(True, "send zero commands when no plan has a negative "
                                            "task cost (reaching would cost more effort than the "
                                            "reward; doing nothing costs 0)")

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from arm_sim import ArmParams, PlantState, control_step, make_target_sets, start_state
+from arm_sim import ArmParams, PlantState, control_step, make_target_sets, start_state  # noqa: F401
 from nops_planner import NOPSPlanner, NOPSSettings, box_qp, optimal_duration, solve_fixed_duration
 from nops_planner import _kernels
 from nops_planner.arm_model import linearize_analytic, pack_state
@@ -238,3 +238,28 @@ def test_compiled_closed_loop_equals_the_reference_on_A():
     assert fast.J == pytest.approx(ref.J, rel=1e-6)
     # Re-plans stop after a few iterations, which lets rounding differences grow a little.
     np.testing.assert_allclose(fast.commands, ref.commands, rtol=0, atol=1e-3)
+
+
+def test_an_unprofitable_warm_replan_is_searched_again_before_zero_commands():
+    class FailingReplan(NOPSPlanner):
+        """A re-plan that returns a plan costing more than it pays (as a stopped solve can)."""
+
+        def _replan(self, x, remaining):
+            super()._replan(x, remaining)
+            self._episode.plan = dataclasses.replace(self._episode.plan, objective=1.0)
+
+    s = start_state(P, 1)
+    out = {}
+    for research in (True, False):
+        planner = FailingReplan(P, NOPSSettings(research_when_unprofitable=research))
+        planner.reset(SETS["A"])
+        u0 = planner.command(s)
+        s1 = control_step(P, s, u0[None, :])
+        out[research] = planner.command(s1)
+        if research:       # the full search found a plan that pays and the command is its first
+            assert planner.plan.objective < 0.0
+            np.testing.assert_allclose(out[True], planner.plan.commands[0], rtol=0, atol=1e-12)
+        else:
+            assert planner.plan is None
+    assert np.all(out[False] == 0.0)
+    assert np.sum(out[True]) > 0.05
