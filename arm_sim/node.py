@@ -11,6 +11,11 @@ record_process is false: arm_sim.simulator.BagRecorder's thread, or record_backg
 inline); an episode's EpisodeResult is published after its last ArmState and once
 its bag is closed and complete, so a reader of result.bag_path sees the whole episode.
 Plant parameters are declared read-only with the prefix ``plant.``.
+Restart (parameter resume, set by bringup's supervisor on a restart): the episode ids continue past the
+highest of bag_dir's bags, and the episode the previous process's death cut (the newest bag, without a
+result) is repaired (bag repair, the original kept as .orig) and ended with an EpisodeResult of outcome
+"aborted" (cost unknown: NaN), published once someone listens, so the controller waiting for it
+ends its goal.
 """
 
 from __future__ import annotations
@@ -59,6 +64,9 @@ class ArmSimNode(Node):
         d("marker_every", 5, ParameterDescriptor(description="publish markers every N steps"))
         d("idle_rate", 10.0, ParameterDescriptor(description="state publication rate when no episode runs "
                                                              "(Hz, 0 = none)"))
+        d("resume", False, ParameterDescriptor(
+            description="a restart: continue bag_dir's episode ids, end the episode the last process's "
+                        "death cut as aborted"))
         convert.declare_dataclass_parameters(self, ArmParams, prefix="plant.", read_only=True)
         self.params = convert.dataclass_from_parameters(self, ArmParams, prefix="plant.")
         self.mode = self.get_parameter("mode").value
@@ -100,6 +108,9 @@ class ArmSimNode(Node):
         idle = float(self.get_parameter("idle_rate").value)
         if idle > 0:
             self.create_timer(1.0 / idle, self.idle_callback)
+        self.cut = None           # resume: the cut episode's EpisodeResult, until published
+        if self.get_parameter("resume").value and bag_dir:
+            self._resume(Path(bag_dir))
         self.get_logger().info(f"arm_sim ready: mode {self.mode}, muscle law {self.params.muscle_law}, "
                                f"recording to {bag_dir or 'nowhere'}")
 
@@ -240,11 +251,107 @@ class ArmSimNode(Node):
         target.color.r, target.color.g, target.color.a = 1.0, 0.3, 0.9
         return MarkerArray(markers=[arm, target])
 
+    # ---- restart ----
+    def _resume(self, bag_dir: Path) -> None:
+        last, newest = resume_point(bag_dir, self.sim.bag_prefix)
+        self.sim.continue_ids_after(last)
+        self.get_logger().info(f"arm_sim resumed: episode ids continue after {last}")
+        if newest is None:
+            return
+        msg, note = cut_episode_result(newest, self.params.dt_control)
+        if note:
+            self.get_logger().warning(note)
+        if msg is None:
+            return
+        self.cut = msg
+        t0 = self.get_clock().now()
+        self._cut_timer = None
+
+        def publish_when_heard():
+            # A result published before any controller matched this new publisher is lost (volatile):
+            # wait until a subscriber matched and the count held for a moment (or 10 s passed).
+            waited = (self.get_clock().now() - t0).nanoseconds * 1e-9
+            n = self.result_pub.get_subscription_count()
+            if (n and waited >= 1.5) or waited >= 10.0:
+                self._cut_timer.cancel()
+                self.destroy_timer(self._cut_timer)
+                self.result_pub.publish(self.cut)
+                self.get_logger().warning(f"episode {self.cut.episode_id} ({self.cut.controller}) was cut by "
+                                          f"the last process's end: result published as aborted")
+                self.cut = None
+
+        self._cut_timer = self.create_timer(0.25, publish_when_heard)
+
     def shutdown(self):
         """Close a running episode's bag (outcome 'aborted'), write out the recorder's queue, stop it."""
         summary = self.sim.close()
         if summary is not None:
             self.get_logger().info(f"episode {summary.episode_id} aborted at shutdown; bag closed")
+
+
+def resume_point(bag_dir: Path, prefix: str = "sim") -> tuple[int, Optional[Path]]:
+    """(the highest episode id of the bags <prefix>_<date>_<time>_<id>_x.._y.. in bag_dir, the newest
+    such bag folder or None)."""
+    import re
+    pattern = re.compile(rf"{re.escape(prefix)}_\d{{8}}_\d{{6}}_(\d+)_x[-+]\d+_y[-+]\d+")
+    best, newest = 0, None
+    try:
+        entries = list(bag_dir.iterdir())
+    except OSError:
+        return 0, None
+    for e in entries:
+        m = pattern.fullmatch(e.name)
+        if m and e.is_dir():
+            eid = int(m.group(1))
+            if eid >= best:
+                best, newest = eid, e
+    return best, newest
+
+
+def cut_episode_result(folder: Path, dt: float) -> tuple[Optional[EpisodeResult], str]:
+    """(the "aborted" EpisodeResult of the episode recorded in folder if its recording was cut, or None;
+    a note for the log).  A bag that does not read is repaired first (bags.repair_bag, in place: the
+    original kept as .orig)."""
+    import math
+    import time
+
+    from . import bags
+    # the previous process's recorder child writes out what it held once its pipe ends: let it finish
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        try:
+            age = time.time() - max(f.stat().st_mtime for f in folder.iterdir())
+        except (OSError, ValueError):
+            break
+        if age >= 0.5:
+            break
+        time.sleep(0.1)
+    note = ""
+    try:
+        episodes = bags.read_episodes(folder)
+    except (bags.BagError, OSError) as exc:
+        try:
+            folder = bags.repair_bag(folder)
+            episodes = bags.read_episodes(folder)
+            note = f"{folder}: cut bag repaired ({exc})"
+        except Exception as exc2:  # noqa: BLE001 - a bag beyond repair is reported, the node starts anyway
+            return None, f"{folder}: cut bag not repaired: {type(exc2).__name__}: {exc2}"
+    if not episodes or episodes[-1].complete:
+        return None, note
+    e = episodes[-1]
+    msg = EpisodeResult()
+    msg.target = convert.point(e.target)
+    msg.cost = msg.effort = math.nan
+    msg.steps = int(e.steps)
+    msg.duration = float(e.steps * dt)
+    msg.reached = False
+    msg.final_distance = float(np.linalg.norm(e.hand[-1] - e.target)) if e.hand.size else math.nan
+    msg.controller = e.controller
+    msg.policy_version = int(e.policy_version)
+    msg.episode_id = int(e.episode_id)
+    msg.bag_path = str(folder)
+    msg.outcome = "aborted"
+    return msg, note
 
 
 def main(args=None):

@@ -5,7 +5,10 @@ topics"), so each node stays thin: it supplies `start(target)` and `command(stat
 does the rest.  An episode: validate the target -> /arm/reset with the target -> on every /arm/state of
 that episode publish the controller's command for that step (works in lockstep and realtime) -> the
 simulator's /arm/episode_result ends it.  A new goal (action or /goal) pre-empts the running one;
-cancellation is honoured between steps.
+cancellation is honoured between steps.  An episode the simulator no longer runs (it died, or was
+restarted: its states are of other episodes for SIM_LOST_TIMEOUT s) or that gets no state at all for
+SIM_SILENT_TIMEOUT s ends as "aborted" with the reason (lost_result), instead of waiting for a result
+that cannot come.
 """
 
 from __future__ import annotations
@@ -55,6 +58,18 @@ RESULT_TIMEOUT = 1.0
 RESET_REPLY_TIMEOUT = 1.0
 RESET_ATTEMPTS = 3
 
+#: A running episode whose simulator publishes only states of other episodes (idle ones, episode 0, from
+#: a restarted simulator) for this long (s) is over for the simulator: it ends as "aborted".  The normal
+#: end (an episode-0 state, then the result once its bag is closed) takes milliseconds; a pre-emption
+#: by another controller's goal brings its own "preempted" result.
+SIM_LOST_TIMEOUT = 3.0
+#: A running episode without any /arm/state for this long (s) ends as "aborted": the simulator died or
+#: is stopped (nothing publishes at all, not even idle states).  Long enough to sit out a stall of a
+#: few seconds, after which a resumed simulator carries on.
+SIM_SILENT_TIMEOUT = 10.0
+#: How often (s) the running episode is checked against those two limits.
+WATCH_PERIOD = 0.5
+
 
 @dataclass
 class _Active:
@@ -71,6 +86,8 @@ class _Active:
     timed_out: bool = False      #: ended by the goal's time_limit
     reset_attempt: int = 0       #: /arm/reset requests sent for this episode
     reset_future: object = None  #: the last one's Future: only its reply counts
+    seen_at: float = 0.0         #: time.monotonic() of its last state (or of its start)
+    other_since: Optional[float] = None  #: since when only states of other episodes came
 
 
 class ReachServer:
@@ -103,6 +120,9 @@ class ReachServer:
         self.last_state_episode = 0
         self.last_result_episode = -1
         self._resets_in_flight: set = set()     # Futures of /arm/reset requests still waiting for a reply
+        self._state_seen_at = time.monotonic()  # of the last /arm/state of any episode
+        self.sim_lost_timeout, self.sim_silent_timeout = SIM_LOST_TIMEOUT, SIM_SILENT_TIMEOUT
+        node.create_timer(WATCH_PERIOD, self._watch)
         self.command_pub = node.create_publisher(MuscleCommand, "arm/command", convert.RELIABLE)
         self.reset_cli = node.create_client(ResetArm, "arm/reset")
         # states in and commands out as raw CDR (arm_sim.cdr): the control loop's hot path
@@ -276,6 +296,7 @@ class ReachServer:
                                            f"reset's reply says {resp.episode_id}: following the reply")
             pending.last_step = -1
         pending.episode_id = int(resp.episode_id)
+        pending.seen_at, pending.other_since = time.monotonic(), None
         self._send(convert.state_arrays(resp.state))     # nothing new if its first state was answered
 
     def state_callback(self, data: bytes):
@@ -286,6 +307,7 @@ class ReachServer:
             return
         previous, self.last_state_episode = self.last_state_episode, state["episode_id"]
         act = self.active
+        now = self._state_seen_at = time.monotonic()
         if act is not None and act.episode_id < 0 and state["step"] == 0 \
                 and self._resets_in_flight == {act.reset_future} and state["episode_id"] not in (0, previous) \
                 and np.array_equal(state["target"], act.target):
@@ -293,8 +315,13 @@ class ReachServer:
             # it before its reply, which then takes another round trip through this node's executor):
             # answer it now.  The reply confirms the episode id (_on_reset).
             act.episode_id = int(state["episode_id"])
-        if act is None or act.episode_id < 0 or state["episode_id"] != act.episode_id:
+        if act is None or act.episode_id < 0:
             return
+        if state["episode_id"] != act.episode_id:
+            if act.other_since is None:
+                act.other_since = now
+            return
+        act.seen_at, act.other_since = now, None
         step = state["step"]
         limit = float(act.goal_handle.request.time_limit) if act.goal_handle is not None else 0.0
         over_time = limit > 0.0 and step * self.params.dt_control >= limit - 1e-12
@@ -343,6 +370,42 @@ class ReachServer:
             return
         self.active = None
         act.done.set_result((msg, f"episode {msg.episode_id}: {msg.outcome}"))
+
+
+    def _watch(self) -> None:
+        """End the running episode as aborted if its simulator is gone (SIM_LOST_TIMEOUT,
+        SIM_SILENT_TIMEOUT)."""
+        act = self.active
+        if act is None or act.episode_id < 0 or act.done.done():
+            return
+        now = time.monotonic()
+        reason = ""
+        if now - max(self._state_seen_at, act.seen_at) >= self.sim_silent_timeout:
+            reason = f"no /arm/state for {self.sim_silent_timeout:g} s: the simulator stopped"
+        elif act.other_since is not None and now - act.other_since >= self.sim_lost_timeout:
+            reason = (f"the simulator has run other episodes (now {self.last_state_episode}) for "
+                      f"{now - act.other_since:.1f} s without its result: it was restarted or lost it")
+        if reason:
+            self.node.get_logger().warning(f"episode {act.episode_id} aborted: {reason}")
+            self.active = None
+            msg = lost_result(act, int(self._version()), self.params.dt_control)
+            act.done.set_result((msg, f"episode {act.episode_id}: aborted: {reason}"))
+
+
+def lost_result(act: _Active, policy_version: int, dt: float) -> EpisodeResult:
+    """The EpisodeResult of an episode whose simulator is gone: outcome "aborted", what the controller
+    knows (its steps); cost and final distance unknown (NaN)."""
+    msg = EpisodeResult()
+    msg.target = convert.point(act.target)
+    msg.cost = msg.effort = msg.final_distance = math.nan
+    msg.steps = max(0, act.last_step)
+    msg.duration = msg.steps * dt
+    msg.reached = False
+    msg.controller = act.controller
+    msg.policy_version = int(policy_version)
+    msg.episode_id = int(act.episode_id)
+    msg.outcome = "aborted"
+    return msg
 
 
 def _finish(pending: _Active, result_msg, message: str) -> None:

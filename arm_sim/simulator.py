@@ -473,6 +473,10 @@ class Simulator:
         if flush is not None:
             flush()
 
+    def continue_ids_after(self, last_id: int) -> None:
+        """Number the next episode last_id + 1 (a restarted simulator continues its predecessor's ids)."""
+        self._next_id = max(self._next_id, int(last_id) + 1)
+
     def refuse(self, reason: str) -> None:
         self.refused += 1
         self.last_refusal = reason

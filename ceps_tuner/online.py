@@ -12,7 +12,9 @@ Versions: the policy node is their authority.  The adapter learns the running ve
 own and every version saved in save_dir (so later runs continue the numbering and never replace a
 saved file), within the node's bounds (xcsf_policy.node.check_update_bounds).  While its weights are
 those of the running version, an update is sparse against it; otherwise (the node runs a version the
-adapter did not make) the update carries every weight.
+adapter did not make) the update carries every weight.  A restarted tuner (the node's resume parameter)
+starts from the latest saved version and sends it (every weight) to a policy node running an older one,
+so a version saved just before a crash is neither lost nor numbered twice.
 """
 
 from __future__ import annotations

@@ -6,6 +6,11 @@ mode; their logs go to <bag-dir>/logs.  The process layout is what measured best
 (arm_sim.compose, "arm_sim+xcsf_policy": 1.5-2x the steps/s of two processes), in realtime each node has
 its own (fewer missed deadlines at 100 Hz, and a crash or stall of one node cannot take or hold the
 other).  --compose and --separate choose the layout whatever the mode.
+A node process that dies is restarted (reach_cli.processes.Supervisor: 0.5 s, doubling to 8 s, back to
+0.5 s after a minute up; given up on after 10 deaths in a row, each within a minute of its start, which
+ends bringup); a restarted node resumes: the simulator ends the cut episode as aborted and continues
+the episode ids, the policy node and the tuner load the latest version saved since bringup started
+(docs/reliability.md).  --no-respawn: the first death ends bringup, as before.
 `ros2 launch adaptive_reach adaptive_reach.launch.py` (apt Jazzy) starts the four nodes in four processes.
 """
 
@@ -24,8 +29,10 @@ TUNER_DEFAULTS = {"cem.sigma2_init": 0.01}
 
 
 def add_arguments(p) -> None:
+    from xcsf_policy import DEFAULT_POLICY
     p.add_argument("--mode", default="realtime", choices=["realtime", "lockstep"], help="simulator mode")
-    p.add_argument("--policy", default="policies/pi_dagger.npz", help="policy file (policy node and tuner)")
+    p.add_argument("--policy", default=DEFAULT_POLICY,
+                   help=f"policy file (policy node and tuner; default: {DEFAULT_POLICY})")
     p.add_argument("--bag-dir", default="bags/live", help="episode bags of the live system")
     p.add_argument("--no-tuner", action="store_true", help="do not start the tuner")
     p.add_argument("--loopback", action="store_true", help="keep DDS on this machine (as the tests do)")
@@ -33,6 +40,11 @@ def add_arguments(p) -> None:
                    help="stop after this many seconds (default: 0, until Ctrl-C)")
     p.add_argument("--force", action="store_true",
                    help="start even if another system answers on this ROS domain")
+    p.add_argument("--no-respawn", action="store_true",
+                   help="do not restart a node that dies: stop them all (default: restart it, with a backoff)")
+    p.add_argument("--max-restarts", type=int, default=None,
+                   help="give up on a node after this many deaths in a row, each within a minute of its "
+                        "start (default: 10)")
     layout = p.add_mutually_exclusive_group()
     layout.add_argument("--compose", dest="compose", action="store_const", const=True, default=None,
                         help="the simulator and the policy node in one process (arm_sim.compose; the "
@@ -57,26 +69,33 @@ def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=N
     xcsf_policy share one process ("arm_sim+xcsf_policy"), else each node has its own; None: the
     mode's default (default_compose)."""
     from reach_cli.processes import NodeProcess
+    from xcsf_policy.node import highest_saved_version
     policy = str(Path(policy).resolve())
     bag_dir = str(Path(bag_dir).resolve())
     log_dir = log_dir or Path(bag_dir) / "logs"
     save_dir = str(Path(bag_dir).parent.parent / "policies" / "versions")
     sim, pol = {"mode": mode, "bag_dir": bag_dir}, {"policy_file": policy, "save_dir": save_dir}
+    # What a restarted node (Supervisor) is started with: the simulator ends the episode its death cut
+    # and continues the episode ids; the policy node and the tuner load the latest version saved by
+    # this run (numbered past every version saved before it started), not one of an earlier run.
+    resume = {"resume": True, "resume_min_version": highest_saved_version(save_dir) + 1}
+    restart = {"arm_sim": {"resume": True}, "xcsf_policy": resume, "ceps_tuner": resume}
     if compose is None:
         compose = default_compose(mode)
     if compose:
         nodes = [NodeProcess("arm_sim+xcsf_policy", env=env, log_dir=log_dir,
-                             composed={"arm_sim": sim, "xcsf_policy": pol}),
+                             composed={"arm_sim": sim, "xcsf_policy": pol},
+                             restart_params={n: restart[n] for n in ("arm_sim", "xcsf_policy")}),
                  NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir)]
     else:
-        nodes = [NodeProcess("arm_sim", sim, env=env, log_dir=log_dir),
+        nodes = [NodeProcess("arm_sim", sim, env=env, log_dir=log_dir, restart_params=restart["arm_sim"]),
                  NodeProcess("nops_planner", {"mode": mode}, env=env, log_dir=log_dir),
-                 NodeProcess("xcsf_policy", pol, env=env, log_dir=log_dir)]
+                 NodeProcess("xcsf_policy", pol, env=env, log_dir=log_dir, restart_params=resume)]
     if tuner:
         params = {"policy_file": policy, "online": True,
                   "save_dir": save_dir,
                   **TUNER_DEFAULTS, **(tuner_params or {})}
-        nodes.append(NodeProcess("ceps_tuner", params, env=env, log_dir=log_dir))
+        nodes.append(NodeProcess("ceps_tuner", params, env=env, log_dir=log_dir, restart_params=resume))
     return nodes
 
 
@@ -120,7 +139,10 @@ def run(args) -> int:
     from reach_cli.processes import loopback_env
 
     from reach_cli.checks import number
+    from reach_cli.processes import MAX_RESTARTS, Supervisor
     number("--duration", args.duration, 0, meaning="seconds, 0: until Ctrl-C")
+    max_restarts = MAX_RESTARTS if args.max_restarts is None else args.max_restarts
+    number("--max-restarts", max_restarts, 0, integer=True, meaning="deaths in a row")
     env = loopback_env() if args.loopback else None
     if not args.force:
         found = running_systems(env)
@@ -141,9 +163,17 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, handler)
     t0 = time.monotonic()
     code = 0
+    supervisor = None if args.no_respawn else Supervisor(nodes, max_restarts=int(max_restarts))
     try:
         while not stop["now"]:
             time.sleep(0.2)
+            if supervisor is not None:
+                if supervisor.poll():
+                    code = 1
+                    break
+                if args.duration and time.monotonic() - t0 > args.duration:
+                    break
+                continue
             dead = [n for n in nodes if not n.alive()]
             if dead:
                 for n in dead:
