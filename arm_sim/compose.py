@@ -1,7 +1,7 @@
 """Several of the project's nodes in one process, on one executor: a component container in Python.
 
     ros2 run adaptive_reach compose arm_sim xcsf_policy --ros-args \\
-        -p arm_sim:mode:=lockstep -p xcsf_policy:policy_file:=policies/pi_dagger.npz
+        -p arm_sim:mode:=lockstep -p xcsf_policy:policy_file:=policies/pi_workspace.npz
 
 Parameters go to one node with the ROS node-name prefix (`-p NODE:NAME:=VALUE`); an unprefixed `-p`
 reaches every node that declares it. The nodes keep their names, topics, services and actions, so

@@ -91,6 +91,21 @@ def generate_learning_targets(p: ArmParams, rng: np.random.Generator, n: int = 5
     return np.array(out)
 
 
+def random_workspace_targets(p: ArmParams, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n targets drawn uniformly over the area of the reachable workspace; (n, 2) in m.
+
+    Rejection sampling in the square of side 2 (l1 + l2) around the shoulder: a draw is kept
+    when it lies in the image of the joint ranges (plant.reachable)."""
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    reach = p.l1 + p.l2
+    out = np.empty((0, 2))
+    while out.shape[0] < n:
+        xy = rng.uniform(-reach, reach, size=(2 * (n - out.shape[0]) + 8, 2))
+        out = np.concatenate([out, xy[reachable(p, xy)]])
+    return out[:n]
+
+
 def grid_test_targets(p: ArmParams) -> np.ndarray:
     """The test set T: joint-space grid, q1 10 x q2 12 over the ranges, kept where q2 > 10 deg, y > 0."""
     q1 = np.linspace(p.q_min[0], p.q_max[0], 10)

@@ -30,7 +30,7 @@ from adaptive_reach.action import Adapt
 from adaptive_reach.msg import PolicyParameters
 from arm_sim import convert
 from arm_sim.reach_server import ReachServer, sleep_async
-from xcsf_policy.node import default_policy_path
+from xcsf_policy.node import default_policy_path, latest_saved_policy
 from xcsf_policy.policy import PolicyFileError, XCSFPolicy
 
 from .cem import CEMSettings
@@ -56,6 +56,11 @@ class CEPSTunerNode(Node):
         d("time_limit", 0.0, ParameterDescriptor(description="online: seconds of tuning per target (0 = none)"))
         d("save_dir", "policies/versions", ParameterDescriptor(description="every accepted version goes here"))
         d("seed", 0, ParameterDescriptor(description="seed of the tuner's generator"))
+        d("resume", False, ParameterDescriptor(
+            description="a restart: start from the latest version saved in save_dir (>= resume_min_version "
+                        "and newer than policy_file's) and send it to a policy node running an older one"))
+        d("resume_min_version", 0, ParameterDescriptor(
+            description="resume: the lowest saved version to consider (bringup: past those of earlier runs)"))
         d("check_episode", True, ParameterDescriptor(description="check candidates by a real episode"))
         d("weighting", "protected", ParameterDescriptor(
             description="LCEPS weights: binary (the paper), share (classifiers the L movements use move less), "
@@ -70,6 +75,13 @@ class CEPSTunerNode(Node):
             policy = XCSFPolicy.load(path)
         except PolicyFileError as exc:
             raise SystemExit(f"ceps_tuner: cannot start: {exc}") from None
+        self.resumed = False       # resumed from a saved version not yet known to run on the policy node
+        if self.get_parameter("resume").value:
+            floor = max(int(self.get_parameter("resume_min_version").value), policy.version + 1)
+            saved, saved_path = latest_saved_policy(self.get_parameter("save_dir").value, floor, like=policy)
+            if saved is not None:
+                self.get_logger().info(f"resumed: version {saved.version} from {saved_path}")
+                policy, path, self.resumed = saved, str(saved_path), True
         self.adapter = OnlineAdapter(policy, self.get_parameter("save_dir").value, cem=cem,
                                      seed=int(self.get_parameter("seed").value),
                                      weighting=self.get_parameter("weighting").value,
@@ -94,6 +106,8 @@ class CEPSTunerNode(Node):
                                    goal_callback=self.adapt_goal_callback,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT)
         self.create_timer(0.2, self.online_callback)
+        if self.resumed:
+            self.create_timer(1.0, self.send_resumed_version)
         self.get_logger().info(f"ceps_tuner ready: {path} version {self.adapter.version}, online "
                                f"{self.get_parameter('online').value}")
 
@@ -104,6 +118,25 @@ class CEPSTunerNode(Node):
     def version_callback(self, msg: UInt32):
         self.policy_node_version = int(msg.data)
         self.adapter.observe_running_version(int(msg.data))
+
+    def send_resumed_version(self):
+        """Resumed from a saved version: send it (every weight) while the policy node runs an older one
+        (saved, then the last tuner process ended before its publication reached the node); again each
+        second until the node's /policy/version shows it (a message sent before the node's
+        subscription matched this new publisher is lost)."""
+        running = self.policy_node_version
+        if not self.resumed or running is None or not self.params_pub.get_subscription_count():
+            return
+        if running >= self.adapter.version or self.busy:
+            self.resumed = running < self.adapter.version
+            return
+        update = PolicyParameters()
+        update.header.stamp = self.get_clock().now().to_msg()
+        update.policy_version, update.base_version = self.adapter.version, running
+        update.sparse, update.theta = False, self.adapter.policy.get_param_vector().tolist()
+        update.source = f"resumed tuner (version {self.adapter.version})"
+        self.params_pub.publish(update)
+        self.get_logger().info(f"version {self.adapter.version} sent to the policy node (it runs {running})")
 
     async def _in_thread(self, fn, feedback=None):
         """Run fn() in a worker thread, awaiting it without blocking the executor."""

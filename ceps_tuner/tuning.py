@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
@@ -36,6 +37,30 @@ METHODS = ("lceps", "gceps", "lceps-active")
 #: its variance is refit per kept direction, a mean that raises the reference costs is undone and
 #: the best evaluated sample is kept (see tune and ceps_tuner.protected).
 WEIGHTINGS = ("binary", "share", "exclusive", "protected")
+
+
+
+@dataclass(frozen=True)
+class TuneProfile:
+    """The settings of one tuning recipe: LCEPS weighting, search-cost shaping, budget and CEM."""
+
+    weighting: str
+    goal_weight: float
+    iterations: int
+    cem: CEMSettings
+
+
+#: "default": what measures best (docs/tuning.md): protected LCEPS (every matched classifier moves,
+#: only in directions the L movements do not see), the goal-distance term in the search cost
+#: (a target nobody reaches yet still has a gradient), elites 0.2 and 50 iterations; from pi_dagger
+#: it reaches B with L unchanged, where the paper's settings turn B's J to 0 (the policy learns to
+#: stop moving) and make L 134 % worse.  "paper": Marin & Sigaud's (binary mask, rho 0.8, J alone).
+TUNE_PROFILES = {
+    "default": TuneProfile(weighting="protected", goal_weight=0.2, iterations=50,
+                           cem=CEMSettings(n_samples=100, elite_fraction=0.2, sigma2_init=0.1,
+                                           sigma2_noise=1e-4)),
+    "paper": TuneProfile(weighting="binary", goal_weight=0.0, iterations=20, cem=CEMSettings()),
+}
 
 
 #: Fewest episodes a rollout thread gets: below that a batch is not split (a thread's own

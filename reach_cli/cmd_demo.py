@@ -14,8 +14,10 @@ from pathlib import Path
 
 
 def add_arguments(p) -> None:
+    from xcsf_policy import DEFAULT_POLICY
     p.add_argument("--bag-dir", default="bags/demo", help="where the demo's episode bags go")
-    p.add_argument("--policy", default="policies/pi_dagger.npz", help="policy file for the policy node")
+    p.add_argument("--policy", default=DEFAULT_POLICY,
+                   help=f"policy file for the policy node (default: {DEFAULT_POLICY})")
     p.add_argument("--policy-targets", type=int, default=5, help="learning targets reached by the policy")
 
 

@@ -1,6 +1,11 @@
-"""adaptive-reach train --bags bags/demos_L [MORE ...] [--out FILE] [--force] [--profile paper]
-[--iterations N] [--population N] [--inputs absolute|relative] [--seed S] [--dagger ROUNDS]: an XCSF
-policy from demonstration bags (optionally DAgger rounds on the demonstrations' targets).
+"""adaptive-reach train --bags bags/demos_L [MORE ...] [--out FILE] [--force]
+[--profile default|paper|workspace] [--iterations N] [--condense N] [--members N] [--population N]
+[--inputs absolute|relative] [--velocity-bound V] [--seed S] [--dagger ROUNDS]: an XCSF policy from
+demonstration bags (optionally DAgger rounds on the demonstrations' targets).
+
+The workspace profile is the recipe of the shipped default policy (docs/workspace_policy.md):
+relative inputs, velocities normalised by 2 rad/s, 8 learners from independent seeds, each
+condensed, joined into one population.
 
 The policy goes to --out (default policies/pi_trained.npz); an existing file is never replaced
 without --force, so the shipped policies (policies/pi0.npz, ...) stay as they are.  Damaged episodes
@@ -22,16 +27,29 @@ def add_arguments(p) -> None:
                    help=f"policy file to write (default: {DEFAULT_OUT}); an existing file is refused "
                         f"unless --force")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
-    p.add_argument("--profile", default="default", choices=["default", "paper"],
-                   help="XCSF settings: default (what measures best) or paper (Marin & Sigaud's); "
-                        "default: default")
-    p.add_argument("--iterations", type=int, default=None, help="learning iterations (profile default)")
+    p.add_argument("--profile", default="default", choices=["default", "paper", "workspace"],
+                   help="training recipe: default (XCSF settings that measure best, one learner), paper "
+                        "(Marin & Sigaud's) or workspace (the shipped default policy's: relative inputs, "
+                        "velocities by 2 rad/s, population 2,000, 8 condensed learners in one "
+                        "population); default: default")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="learning iterations of each learner (profile default: 200,000 / 1,000,000 / "
+                        "400,000)")
+    p.add_argument("--condense", type=int, default=None,
+                   help="condensation iterations after learning (GA without mutation or crossover; "
+                        "profile default: 0 / 0 / 200,000)")
+    p.add_argument("--members", type=int, default=None,
+                   help="learners from independent seeds joined into one population (profile default: "
+                        "1 / 1 / 8)")
     p.add_argument("--population", type=int, default=None,
-                   help="XCSF's largest population (profile default: 500 / the paper's)")
-    p.add_argument("--inputs", choices=["absolute", "relative"], default="absolute",
+                   help="XCSF's largest population per learner (profile default: 500 / 500 / 2,000)")
+    p.add_argument("--inputs", choices=["absolute", "relative"], default=None,
                    help="the policy's first two inputs: the target (the paper's) or the hand-to-target error "
-                        "(default: absolute)")
-    p.add_argument("--error-gain", type=float, default=None, help="gain on the error (--inputs relative)")
+                        "(profile default: absolute / absolute / relative)")
+    p.add_argument("--error-gain", type=float, default=None,
+                   help="gain on the error (--inputs relative; default 6)")
+    p.add_argument("--velocity-bound", type=float, default=None,
+                   help="joint-velocity normalisation, rad/s (profile default: 100 (the paper's) / 100 / 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the learner (default: 0)")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: the planner relabels the states the policy visits (default: 0)")
@@ -45,7 +63,9 @@ def run(args) -> int:
 
     from arm_sim import ArmParams, bags
     from arm_sim.progress import Progress
-    from xcsf_policy.policy import PolicySettings, train_policy, xcsf_params_for
+    import dataclasses
+
+    from xcsf_policy.policy import profile_settings, train_policy, xcsf_params_for
 
     from pathlib import Path
 
@@ -60,6 +80,9 @@ def run(args) -> int:
     number("--dagger", args.dagger, 0, integer=True)
     number("--seed", args.seed, 0, integer=True)
     number("--error-gain", args.error_gain, 0, low_open=True)
+    number("--velocity-bound", args.velocity_bound, 0, low_open=True)
+    number("--condense", args.condense, 0, integer=True)
+    number("--members", args.members, 1, integer=True)
     episodes = []
     for folder in args.bags:   # finished demonstrations and relabelled states (DAgger's bags)
         # a damaged episode (a chunk failed its CRC, states missing) is refused, never learnt from
@@ -69,8 +92,9 @@ def run(args) -> int:
             raise ValueError(f"no complete or relabelled episodes in {folder}")
         episodes += found
     p = episodes[0].params() or ArmParams()
-    settings = PolicySettings(inputs=args.inputs, **({} if args.error_gain is None
-                                                      else {"error_gain": args.error_gain}))
+    overrides = {k: v for k, v in (("inputs", args.inputs), ("error_gain", args.error_gain),
+                                   ("velocity_bound", args.velocity_bound)) if v is not None}
+    settings = dataclasses.replace(profile_settings(args.profile), **overrides)
     xp = xcsf_params_for(args.profile, max_population=args.population)
     rng = np.random.default_rng(args.seed)
     if args.dagger > 0:
@@ -101,6 +125,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         policy = train_policy(p, episodes, profile=args.profile, iterations=args.iterations, rng=rng,
                               progress=progress, settings=settings, xcsf_params=xp,
+                              condense=args.condense, members=args.members,
                               provenance={"bags": [str(b) for b in args.bags], "seed": args.seed})
         if "bar" in bar:
             bar["bar"].close()

@@ -64,6 +64,23 @@ def test_tune_writes_a_policy_and_iteration_costs(tmp_path):
     assert XCSFPolicy.load(out).version == XCSFPolicy.load(policy).version + 1
 
 
+@pytest.mark.parametrize("profile, weighting, goal_weight, elite", [
+    (None, "protected", 0.2, 0.2), ("paper", "binary", 0.0, 0.8)])
+def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, goal_weight, elite):
+    """tune's defaults are the measured profile's; --profile paper gives Marin & Sigaud's; an option
+    given explicitly wins over either."""
+    js = tmp_path / "t.json"
+    argv = ["tune", "--policy", str(ROOT / "policies" / "pi_dagger.npz"), "--targets", "A",
+            "--iterations", "1", "--samples", "6", "--out", str(tmp_path / "t.npz"), "--json", str(js)]
+    assert main(argv + ([] if profile is None else ["--profile", profile])) == 0
+    d = json.loads(js.read_text())
+    assert (d["profile"], d["weighting"], d["goal_weight"]) == (profile or "default", weighting, goal_weight)
+    assert d["cem"]["elite_fraction"] == elite and d["cem"]["n_samples"] == 6
+    assert main(argv + ["--weighting", "share", "--elite-fraction", "0.5"]) == 0
+    d = json.loads(js.read_text())
+    assert d["weighting"] == "share" and d["cem"]["elite_fraction"] == 0.5
+
+
 def test_tune_threads_do_not_change_the_result(tmp_path, capsys):
     policy = ROOT / "policies" / "pi_dagger.npz"
     runs = []

@@ -239,3 +239,34 @@ def test_runtime_stages_and_applies_updates_atomically(policy):
     new = pol.get_param_vector()
     assert new[0] == 0.7 and new[5] == -0.2
     np.testing.assert_array_equal(np.delete(new, [0, 5]), np.delete(theta, [0, 5]))
+
+
+def test_the_workspace_recipe_is_deterministic_and_joins_its_condensed_members(demo_episodes):
+    """train --profile workspace: its input map, members from their own seeds condensed and joined
+    into one population; the same seed gives the same policy, another seed another one."""
+    from xcsf_policy.policy import PROFILES, profile_settings
+    from xcsf_policy.xcsf import XCSF
+    small = dict(iterations=3000, condense=1500, xcsf_params=XCSFParams(max_population=60))
+    runs = [train_policy(P, demo_episodes, "workspace", rng=np.random.default_rng(s), members=3, **small)
+            for s in (5, 5, 6)]
+    a, b, c = runs
+    assert a.settings == profile_settings("workspace")
+    assert a.settings.relative and a.settings.velocity_bound == PROFILES["workspace"]["settings"]["velocity_bound"]
+    assert a.provenance["members"] == 3 and a.provenance["condense"] == 1500
+    assert a.model.params.max_population == 180
+    for key, value in a.model.to_dict().items():
+        np.testing.assert_array_equal(value, b.model.to_dict()[key], err_msg=key)
+    assert not np.array_equal(a.get_param_vector(), c.get_param_vector())
+    # The members are the single-member trainings on the spawned streams, condensed.
+    X, Y = samples_from_episodes(P, a.settings, demo_episodes)
+    streams = np.random.default_rng(5).spawn(3)
+    members = []
+    for r in streams:
+        m = XCSF(small["xcsf_params"], 6, 6, r)
+        m.fit(X, Y, 3000, rng=r)
+        m.condense(X, Y, 1500, rng=r)
+        members.append(m)
+    np.testing.assert_array_equal(a.get_param_vector(), XCSF.union(members).get_param_vector())
+    np.testing.assert_array_equal(a.act(start_state(P, 6), make_target_sets(P)["L"][:6]),
+                                  XCSFPolicy(XCSF.union(members), P, a.settings).act(
+                                      start_state(P, 6), make_target_sets(P)["L"][:6]))

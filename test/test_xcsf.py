@@ -505,3 +505,48 @@ def test_input_validation():
         model.fit(np.zeros((3, 5)), np.zeros((3, N_OUT)), 10)
     with pytest.raises(ValueError, match="shape"):
         model.predict(np.zeros((3, 5)))
+
+
+def test_condensation_explores_no_new_conditions(trained):
+    """Condensation creates no new shapes by the GA: every classifier after it has the condition
+    of one before it or is a covering classifier centred on a sample (mutation and crossover are
+    off); the macro-classifier count falls and the numerosity bound holds."""
+    X = np.random.default_rng(7).uniform(-1.0, 1.0, (4000, N_IN))   # the fixture's samples
+    Y = smooth_target(X)
+    model = XCSF.from_dict(trained.to_dict())
+    out = model.condense(X, Y, 20_000, rng=np.random.default_rng(21))
+    assert out.iterations == 20_000 and model.time == trained.time + 20_000
+    assert model.n_active < trained.n_active
+    assert model.numerosity_sum <= model.params.max_population
+    known = np.concatenate([trained.centre, X])
+    for c in model.centre:
+        assert np.abs(known - c).max(axis=1).min() == 0.0
+    assert_affine_maps_are_fresh(model)
+    free = XCSF.from_dict(trained.to_dict())
+    free.fit(X, Y, 20_000, rng=np.random.default_rng(21))
+    assert any(np.abs(known - c).max(axis=1).min() > 0.0 for c in free.centre)
+
+
+def test_union_predicts_the_fitness_weighted_mean_over_all_members():
+    rng = np.random.default_rng(22)
+    params = XCSFParams(max_population=40)
+    a, b = random_population(rng, 30, params), random_population(rng, 25, params)
+    u = XCSF.union([a, b])
+    assert u.n_active == 55 and u.params.max_population == 80
+    np.testing.assert_array_equal(u.get_param_vector(),
+                                  np.concatenate([a.get_param_vector(), b.get_param_vector()]))
+    X = rng.uniform(-1.0, 1.0, (300, N_IN))
+    # Direct formula over the joined classifiers.
+    F = np.concatenate([a.fitness, b.fitness])
+    Wt = np.concatenate([a.weights, b.weights])
+    C = np.concatenate([a.centre, b.centre])
+    m = np.concatenate([a.match(X), b.match(X)], axis=1)
+    Z = np.concatenate([np.ones((X.shape[0], C.shape[0], 1)), X[:, None, :] - C[None]], axis=2)
+    p = np.einsum("bi,imj,bij->bm", m * F, Wt, Z)
+    s = (m * F).sum(axis=1, keepdims=True)
+    expected = np.where(s > 0, p / np.where(s > 0, s, 1.0), 0.0)
+    np.testing.assert_allclose(u.predict(X), expected, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="at least one"):
+        XCSF.union([])
+    with pytest.raises(ValueError, match="condition"):
+        XCSF.union([a, XCSF(XCSFParams(condition="axis"), N_IN, N_OUT, None)])

@@ -166,3 +166,74 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
     best.provenance.update({"train_time_s": train_time, "dagger": outcome.rounds, "dagger_best_round": best_round})
     outcome.policy = best
     return outcome
+
+
+def validation_targets(p: ArmParams) -> np.ndarray:
+    """The validation set V: 60 targets uniform over the reachable workspace (seed 7), disjoint from
+    T in practice (a grid); it chooses DAgger rounds and training settings, T stays held out."""
+    from arm_sim.task import random_workspace_targets
+    return random_workspace_targets(p, 60, np.random.default_rng(7))
+
+
+def run_workspace_dagger(p: ArmParams, episodes, rounds: int, targets_per_round: int = 200,
+                         seed: int = 0, jobs: int = 1, scheduler: Optional[str] = None,
+                         relabel_out: Optional[str] = None, max_states: int = 1500,
+                         profile: str = "workspace", show: bool = True,
+                         on_round: Optional[Callable[[dict, XCSFPolicy], None]] = None,
+                         initial: Optional[XCSFPolicy] = None, **train_options) -> DaggerOutcome:
+    """DAgger over the reachable workspace, retraining from scratch on the aggregate each round.
+
+    Round 0 trains the profile's recipe on `episodes` (demonstrations and earlier labels). Each
+    later round draws `targets_per_round` fresh targets uniformly over the workspace, rolls the
+    current policy out to them, has NOPS label up to `max_states` visited states (the final approach
+    of every failure, a thinned sample of the rest), and trains a new policy on everything so far
+    (the profile's members and condensation rebuild the population; continued training of a joined
+    population would not). The round kept is the best on the validation set V (success, then mean
+    J); T is never used. train_options go to train_policy (iterations, members, ...). initial:
+    round 0's policy when it is already trained (this recipe on these episodes and seed).
+    """
+    rng = np.random.default_rng(seed)
+    V = validation_targets(p)
+    aggregate = list(episodes)
+    outcome = DaggerOutcome(None)
+    best_key = None
+    executor = parallel.make_executor(jobs, scheduler)
+    try:
+        for r in range(rounds + 1):
+            stats = {"planner_calls": 0, "relabel_time_s": 0.0}
+            if r > 0:
+                from arm_sim.task import random_workspace_targets
+                targets = random_workspace_targets(p, targets_per_round, rng)
+                labelled, stats = dagger_round(policy, targets, rng, executor, max_states=max_states,
+                                               first_id=10_000 * r + 1, show=show)
+                aggregate.extend(labelled)
+                outcome.labelled_episodes.extend(labelled)
+                if relabel_out:
+                    out = Path(relabel_out) / f"round_{r:02d}"
+                    for e in labelled:
+                        bags.write_episode(out / bags.episode_dirname("relabel", e.episode_id, e.target), p, e)
+            t0 = time.perf_counter()
+            if r == 0 and initial is not None:
+                policy = initial
+            else:
+                policy = train_policy(p, aggregate, profile, rng=np.random.default_rng(seed),
+                                      provenance={"seed": seed, "workspace_dagger_round": r},
+                                      **train_options)
+            train_time = time.perf_counter() - t0
+            ev = rollout(p, policy, V)
+            row = {"round": r, "success_V": float(ev.reached.mean()), "J_mean_V": float(ev.J.mean()),
+                   "samples": int(policy.provenance["samples"]), "planner_calls": stats["planner_calls"],
+                   "relabel_time_s": stats["relabel_time_s"], "train_time_s": train_time,
+                   "success_rollout": stats.get("success_L")}
+            outcome.rounds.append(row)
+            key = (row["success_V"], -row["J_mean_V"])
+            if best_key is None or key > best_key:
+                outcome.policy, best_key = policy, key
+            if on_round is not None:
+                on_round(row, policy)
+    finally:
+        executor.shutdown(wait=True)
+    outcome.policy.provenance.update({"workspace_dagger": outcome.rounds,
+                                      "workspace_dagger_best_round": int(max(
+                                          outcome.rounds, key=lambda w: (w["success_V"], -w["J_mean_V"]))["round"])})
+    return outcome

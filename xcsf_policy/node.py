@@ -33,6 +33,7 @@ from adaptive_reach.srv import SavePolicy
 from arm_sim import convert
 from arm_sim.reach_server import ReachServer
 
+from . import DEFAULT_POLICY
 from .policy import PolicyFileError, XCSFPolicy
 from .runtime import PolicyRuntime
 
@@ -78,9 +79,34 @@ def highest_saved_version(folder) -> int:
     return best
 
 
+def latest_saved_policy(folder, min_version: int = 0, like: "XCSFPolicy | None" = None):
+    """(the policy of the highest version >= min_version among folder's policy_vNNNN*.npz files that
+    loads, and matches like's parameter count if given; its path), or (None, None).  A file that does
+    not load is passed over for the next lower version (a restart then runs the newest intact one)."""
+    import re
+    found = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return None, None
+    for name in names:
+        m = re.fullmatch(r"policy_v(\d+)(?:-(\d+))?\.npz", name)
+        if m and int(m.group(1)) >= min_version:
+            found.append((int(m.group(1)), int(m.group(2) or 1), name))
+    for _, _, name in sorted(found, reverse=True):
+        path = Path(folder) / name
+        try:
+            policy = XCSFPolicy.load(path)
+        except PolicyFileError:
+            continue
+        if like is None or policy.n_params == like.n_params:
+            return policy, path
+    return None, None
+
+
 def default_policy_path() -> str:
     root = os.environ.get("ADAPTIVE_REACH_ROOT", os.getcwd())
-    return str(Path(root) / "policies" / "pi_dagger.npz")
+    return str(Path(root) / DEFAULT_POLICY)
 
 
 class XCSFPolicyNode(Node):
@@ -96,11 +122,23 @@ class XCSFPolicyNode(Node):
                                ParameterDescriptor(description="policy file (.npz) to load at start"))
         self.declare_parameter("save_dir", "policies/versions",
                                ParameterDescriptor(description="where save requests without a path go"))
+        self.declare_parameter("resume", False, ParameterDescriptor(
+            description="a restart: run the latest version saved in save_dir (>= resume_min_version and "
+                        "newer than policy_file's) instead of policy_file's"))
+        self.declare_parameter("resume_min_version", 0, ParameterDescriptor(
+            description="resume: the lowest saved version to consider (bringup: past those of earlier runs)"))
         path = self.get_parameter("policy_file").value
         try:
             policy = XCSFPolicy.load(path)
         except PolicyFileError as exc:
             raise SystemExit(f"xcsf_policy: cannot start: {exc}") from None
+        if self.get_parameter("resume").value:
+            floor = max(int(self.get_parameter("resume_min_version").value), policy.version + 1)
+            saved, saved_path = latest_saved_policy(self.get_parameter("save_dir").value, floor, like=policy)
+            if saved is not None:
+                self.get_logger().info(f"resumed: version {saved.version} from {saved_path} "
+                                       f"(policy_file {path} holds version {policy.version})")
+                policy, path = saved, str(saved_path)
         self.runtime = PolicyRuntime(policy, source=path)
         self.version_pub = self.create_publisher(UInt32, "policy/version", convert.LATCHED)
         self.create_subscription(PolicyParameters, "policy/parameters", self.parameters_callback,

@@ -32,6 +32,7 @@ import numpy as np
 from arm_sim import ArmParams, PlantState, hand_position
 from arm_sim.plant import hand_xy
 
+from . import DEFAULT_POLICY  # noqa: F401 - re-exported
 from .xcsf import XCSF, XCSFParams
 
 POLICY_FORMAT = "adaptive_reach.xcsf_policy"
@@ -430,35 +431,78 @@ def samples_from_episodes(params: ArmParams, settings: PolicySettings, episodes)
     return np.concatenate(xs), np.clip(np.concatenate(ys), 0.0, 1.0)
 
 
+#: Training profiles. iterations: learning iterations of each member; condense: condensation
+#: iterations after them (XCSF.condense); members: learners from independent seeds joined into one
+#: population (XCSF.union); population, settings: the XCSF population bound and the input map.
+#: "workspace" is the workspace policy's recipe (relative inputs, joint velocities normalised by
+#: 2 rad/s so that they span about as much of the input space as the other inputs); see
+#: docs/workspace_policy.md for the measurements behind it.
 PROFILES = {
     "default": dict(iterations=200_000),
     "paper": dict(iterations=1_000_000),
+    "workspace": dict(iterations=400_000, condense=200_000, members=8, population=2000,
+                      settings=dict(inputs="relative", error_gain=6.0, velocity_bound=2.0)),
 }
+
+
+def profile_settings(profile: str) -> PolicySettings:
+    """The input map a training profile uses (PolicySettings() unless the profile sets one)."""
+    if profile not in PROFILES:
+        raise ValueError(f"unknown training profile {profile!r} ({', '.join(PROFILES)})")
+    return PolicySettings(**PROFILES[profile].get("settings", {}))
 
 
 def xcsf_params_for(profile: str, max_population: Optional[int] = None) -> XCSFParams:
     """The profile's XCSF settings, with its largest population replaced if max_population is given."""
     if profile == "paper":
         xp = XCSFParams.paper()
-    elif profile == "default":
+    elif profile in PROFILES:
         xp = XCSFParams.default()
+        if "population" in PROFILES[profile]:
+            xp = dataclasses.replace(xp, max_population=PROFILES[profile]["population"])
     else:
-        raise ValueError(f"unknown training profile {profile!r} (default, paper)")
+        raise ValueError(f"unknown training profile {profile!r} ({', '.join(PROFILES)})")
     return xp if max_population is None else dataclasses.replace(xp, max_population=int(max_population))
 
 
 def train_policy(params: ArmParams, episodes, profile: str = "default", iterations: Optional[int] = None,
                  rng: Optional[np.random.Generator] = None, settings: Optional[PolicySettings] = None,
                  progress: Optional[Callable[[int, int], None]] = None,
-                 xcsf_params: Optional[XCSFParams] = None, provenance: Optional[dict] = None) -> XCSFPolicy:
-    """Train a fresh XCSF policy on the (state, command) pairs of the episodes."""
+                 xcsf_params: Optional[XCSFParams] = None, provenance: Optional[dict] = None,
+                 condense: Optional[int] = None, members: Optional[int] = None) -> XCSFPolicy:
+    """Train a fresh XCSF policy on the (state, command) pairs of the episodes.
+
+    The profile gives the defaults of everything left None: iterations, condense (condensation
+    iterations after learning), members (independent learners, each from its own stream of rng,
+    joined into one population), the XCSF settings and the input map. progress(i, total) counts
+    the iterations of all members together.
+    """
     rng = rng if rng is not None else np.random.default_rng(0)
-    settings = settings or PolicySettings()
+    prof = PROFILES.get(profile)
+    if prof is None:
+        raise ValueError(f"unknown training profile {profile!r} ({', '.join(PROFILES)})")
+    settings = settings or profile_settings(profile)
     X, Y = samples_from_episodes(params, settings, episodes)
     xp = xcsf_params or xcsf_params_for(profile)
-    iters = PROFILES[profile]["iterations"] if iterations is None else int(iterations)
-    model = XCSF(xp, 6, 6, rng)
-    model.fit(X, Y, iters, rng=rng, progress=progress)
-    prov = {"profile": profile, "iterations": iters, "samples": int(X.shape[0]),
-            "episodes": len(episodes), **(provenance or {})}
+    iters = prof["iterations"] if iterations is None else int(iterations)
+    n_cond = prof.get("condense", 0) if condense is None else int(condense)
+    n_members = prof.get("members", 1) if members is None else int(members)
+    if iters < 0 or n_cond < 0 or n_members < 1:
+        raise ValueError(f"iterations ({iters}) and condense ({n_cond}) must be >= 0, members "
+                         f"({n_members}) >= 1")
+    total = n_members * (iters + n_cond)
+    streams = [rng] if n_members == 1 else rng.spawn(n_members)
+    models = []
+    for j, r in enumerate(streams):
+        done = j * (iters + n_cond)
+        report = None if progress is None else (lambda i, _n, d=done: progress(d + i, total))
+        model = XCSF(xp, 6, 6, r)
+        model.fit(X, Y, iters, rng=r, progress=report)
+        if n_cond:
+            model.condense(X, Y, n_cond, rng=r, progress=None if report is None else
+                           (lambda i, _n, d=done: progress(d + iters + i, total)))
+        models.append(model)
+    model = models[0] if n_members == 1 else XCSF.union(models)
+    prov = {"profile": profile, "iterations": iters, "condense": n_cond, "members": n_members,
+            "samples": int(X.shape[0]), "episodes": len(episodes), **(provenance or {})}
     return XCSFPolicy(model, params, settings, version=1, provenance=prov)

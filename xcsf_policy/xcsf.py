@@ -48,7 +48,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Optional
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -426,6 +426,33 @@ class XCSF:
         learner; progress(i, iterations) is called after every ~1 % of the iterations. Compacts
         the population at the end if params.compaction.
         """
+        start = time.perf_counter()
+        self._learn(X, Y, iterations, self._fp, rng, progress)
+        if self.params.compaction:
+            self.compact()
+        return FitResult(int(iterations), time.perf_counter() - start, self.n_active,
+                         self.numerosity_sum, self.time)
+
+    def condense(self, X, Y, iterations: int, rng: Optional[np.random.Generator] = None,
+                 progress: Optional[Callable[[int, int], None]] = None) -> FitResult:
+        """Condensation: learning iterations with the GA's mutation and crossover turned off.
+
+        Wilson's condensation, used by Butz, Lanzi & Wilson (2008) to shrink a final XCSF
+        population: the GA still selects in the match sets, but a child is a copy of its
+        parent, so it is subsumed (or competes for numerosity) instead of exploring; deletion
+        then thins out the weak and inexperienced classifiers, and the survivors' models keep
+        training on every sample they match. Covering stays on for a state nothing matches.
+        Arguments as for fit().
+        """
+        fp = self._fp.copy()
+        fp[_k.F_MUTATION] = 0.0
+        fp[_k.F_CROSSOVER] = 0.0
+        start = time.perf_counter()
+        self._learn(X, Y, iterations, fp, rng, progress)
+        return FitResult(int(iterations), time.perf_counter() - start, self.n_active,
+                         self.numerosity_sum, self.time)
+
+    def _learn(self, X, Y, iterations, fp, rng, progress) -> None:
         rng = self._generator(rng)
         X, Y = self._check_xy(X, Y)
         iterations = int(iterations)
@@ -433,19 +460,14 @@ class XCSF:
             raise ValueError("iterations must be >= 0")
         step = max(1, -(-iterations // 100))
         done = 0
-        start = time.perf_counter()
         while done < iterations:
             k = min(step, iterations - done)
             order = rng.integers(0, X.shape[0], size=k)
-            _k.learn_kernel(X, Y, order, self._pop, self._counters, self._fp, self._ip, rng,
+            _k.learn_kernel(X, Y, order, self._pop, self._counters, fp, self._ip, rng,
                             self._dims)
             done += k
             if progress is not None:
                 progress(done, iterations)
-        if self.params.compaction:
-            self.compact()
-        return FitResult(iterations, time.perf_counter() - start, self.n_active,
-                         self.numerosity_sum, self.time)
 
     def learn_one(self, x, y, rng: Optional[np.random.Generator] = None) -> None:
         """One learning iteration on the sample x (n,), y (m,)."""
@@ -735,6 +757,34 @@ class XCSF:
                ("error", "_eps", "f"), ("fitness", "_fitness", "f"),
                ("numerosity", "_num", "i"), ("experience", "_exp", "i"),
                ("setsize", "_setsize", "f"), ("timestamp", "_ts", "i"))
+
+    @classmethod
+    def union(cls, models: "Sequence[XCSF]", rng: Optional[np.random.Generator] = None) -> "XCSF":
+        """One population holding every classifier of several (e.g. learners trained from
+        different seeds on the same samples): a seed ensemble that is still one XCSF.
+
+        The prediction stays sum F_i p_i / sum F_i over the match set, now over the classifiers
+        of every member, so regions where the members disagree are averaged, weighted by
+        fitness. The settings are the first model's with max_population the sum of the
+        members'; the learner time is the largest. theta is the members' thetas concatenated.
+        """
+        models = list(models)
+        if not models:
+            raise ValueError("union needs at least one model")
+        first = models[0]
+        for m in models[1:]:
+            if (m.n_in, m.n_out) != (first.n_in, first.n_out):
+                raise ValueError("union: every model must have the same input and output sizes")
+            if m.params.condition != first.params.condition:
+                raise ValueError("union: every model must have the same condition shape")
+        params = dataclasses.replace(
+            first.params, max_population=sum(m.params.max_population for m in models))
+        d = {f"params.{k}": v for k, v in params.to_dict().items()}
+        d.update({"class": FORMAT_CLASS, "format_version": FORMAT_VERSION, "n_in": first.n_in,
+                  "n_out": first.n_out, "time": max(m.time for m in models)})
+        for key, attr, _ in cls._ARRAYS:
+            d[key] = np.concatenate([getattr(m, attr)[:m.n_active] for m in models])
+        return cls.from_dict(d, rng)
 
     def to_dict(self) -> dict:
         """State as plain numpy arrays and scalars (npz-safe with allow_pickle=False).
