@@ -92,10 +92,10 @@ def run(args) -> int:
     name, targets = parse_targets(p, args.targets)
     L = make_target_sets(p)["L"]
     changes = {}
-    for name, field in (("samples", "n_samples"), ("sigma2_init", "sigma2_init"),
-                        ("sigma2_noise", "sigma2_noise"), ("elite_fraction", "elite_fraction")):
-        if getattr(args, name) is not None:
-            changes[field] = getattr(args, name)
+    for option, field in (("samples", "n_samples"), ("sigma2_init", "sigma2_init"),
+                          ("sigma2_noise", "sigma2_noise"), ("elite_fraction", "elite_fraction")):
+        if getattr(args, option) is not None:
+            changes[field] = getattr(args, option)
     cem = dataclasses.replace(prof.cem, **changes)
     theta0 = policy.get_param_vector().copy()
     before = {"targets": evaluate_theta(policy, theta0, targets), "L": evaluate_theta(policy, theta0, L)}

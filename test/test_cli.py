@@ -75,6 +75,7 @@ def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, 
     assert main(argv + ([] if profile is None else ["--profile", profile])) == 0
     d = json.loads(js.read_text())
     assert (d["profile"], d["weighting"], d["goal_weight"]) == (profile or "default", weighting, goal_weight)
+    assert d["targets"] == "A"
     assert d["cem"]["elite_fraction"] == elite and d["cem"]["n_samples"] == 6
     assert main(argv + ["--weighting", "share", "--elite-fraction", "0.5"]) == 0
     d = json.loads(js.read_text())
