@@ -306,3 +306,70 @@ def test_restarted_policy_node_and_tuner_resume_the_latest_saved_version(tmp_pat
         stop.set()
         for n in (tuner, pol):
             n.stop()
+
+
+@needs_ros
+@pytest.mark.ros
+def test_an_episode_whose_simulator_is_gone_ends_aborted_with_the_reason(ros_context, monkeypatch):
+    """A running episode gets only other episodes' states (a restarted simulator's idle ones) for
+    sim_lost_timeout s, or no state at all for sim_silent_timeout s: it ends as "aborted" with the
+    reason, its EpisodeResult filled with what the controller knows."""
+    from rclpy.executors import SingleThreadedExecutor
+    from arm_sim import cdr, reach_server
+    from test_policy_node import _ResetClient, _bare_reach_server
+    monkeypatch.setattr(reach_server, "WATCH_PERIOD", 0.05)
+    node = ros_context.create_node("sim_gone_test")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+
+    def spin_until(fut, timeout=5.0):
+        end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.02)
+
+    def idle_state():
+        return cdr.encode_arm_state(1, np.zeros(2), np.zeros(2), np.zeros(6), np.array([0.0, 0.3]),
+                                    np.zeros(2), np.full(2, np.nan), 0, 0, False)
+    try:
+        server, sent = _bare_reach_server(node, _ResetClient(answer_from=1))
+        server.sim_lost_timeout, server.sim_silent_timeout = 0.3, 60.0
+        done = server.start_episode(np.array([0.0, 0.4]))
+        end = time.monotonic() + 5.0
+        while not sent and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.02)
+        eid = server.active.episode_id
+        t0 = time.monotonic()
+        while not done.done() and time.monotonic() - t0 < 5.0:
+            server.state_callback(idle_state())        # a restarted simulator: idle states only
+            ex.spin_once(timeout_sec=0.02)
+        msg, text = done.result()
+        assert time.monotonic() - t0 >= 0.3
+        assert msg.outcome == "aborted" and msg.episode_id == eid and msg.controller == "policy"
+        assert "other episodes" in text and server.active is None
+        assert np.isnan(msg.cost) and msg.steps == 0
+        # nothing at all: the silent limit
+        server.sim_lost_timeout, server.sim_silent_timeout = 60.0, 0.3
+        done = server.start_episode(np.array([0.0, 0.4]))
+        spin_until(done)
+        msg, text = done.result()
+        assert msg.outcome == "aborted" and "no /arm/state for 0.3 s" in text
+        # an episode whose states keep coming is left alone
+        server.sim_lost_timeout, server.sim_silent_timeout = 0.3, 0.3
+        done = server.start_episode(np.array([0.0, 0.4]))
+        end = time.monotonic() + 5.0
+        while server.active is None or server.active.episode_id < 0:
+            ex.spin_once(timeout_sec=0.02)
+            assert time.monotonic() < end
+        eid = server.active.episode_id
+        t0 = time.monotonic()
+        step = 0
+        while time.monotonic() - t0 < 1.0:
+            step += 1
+            server.state_callback(cdr.encode_arm_state(1, np.zeros(2), np.zeros(2), np.zeros(6),
+                                                       np.array([0.0, 0.3]), np.zeros(2), np.array([0.0, 0.4]),
+                                                       eid, step, False))
+            ex.spin_once(timeout_sec=0.02)
+        assert not done.done() and server.active.episode_id == eid
+    finally:
+        ex.shutdown(timeout_sec=5)
+        node.destroy_node()
