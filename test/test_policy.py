@@ -270,3 +270,15 @@ def test_the_workspace_recipe_is_deterministic_and_joins_its_condensed_members(d
     np.testing.assert_array_equal(a.act(start_state(P, 6), make_target_sets(P)["L"][:6]),
                                   XCSFPolicy(XCSF.union(members), P, a.settings).act(
                                       start_state(P, 6), make_target_sets(P)["L"][:6]))
+
+
+def test_the_default_policy_is_shipped_and_is_the_workspace_recipe():
+    """xcsf_policy.DEFAULT_POLICY (the node's, bringup's, demo's and tune's default) is a shipped file
+    trained by the workspace profile, and it reaches every L target in closed loop."""
+    from pathlib import Path
+    from xcsf_policy import DEFAULT_POLICY
+    root = Path(__file__).resolve().parent.parent
+    pol = XCSFPolicy.load(root / DEFAULT_POLICY)
+    assert pol.provenance["profile"] == "workspace" and pol.settings.relative
+    res = rollout(pol.params, pol, make_target_sets(pol.params)["L"])
+    assert res.reached.all()
