@@ -23,6 +23,7 @@ COMMANDS = {
     "monitor": ("cmd_monitor", "live view of episodes and policy versions"),
     "play": ("cmd_play", "replay a bag's messages onto their topics: play BAG [--rate R]"),
     "bag": ("cmd_bag", "inspect or repair episode bags: bag info|repair BAG"),
+    "view": ("cmd_view", "Foxglove WebSocket view of the live system, or of bags: view [BAG ...] [--port P]"),
 }
 
 
