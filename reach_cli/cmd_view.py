@@ -27,7 +27,11 @@ def add_arguments(p) -> None:
     p.add_argument("--rate", type=float, default=1.0, help="bags: playback speed factor (default: 1)")
     p.add_argument("--scene-rate", type=float, default=_viewer.SCENE_RATE,
                    help=f"most redraws of /arm/scene per second (default: {_viewer.SCENE_RATE:g}; 0: every "
-                        "state); every state still goes out on /arm/state")
+                        "state)")
+    p.add_argument("--state-rate", type=float, default=_viewer.STATE_RATE,
+                   help=f"live: most /arm/state messages per second sent to the viewer (default: "
+                        f"{_viewer.STATE_RATE:g}, more than the realtime loop's 100; 0: every state; the first "
+                        "and last state of each episode always go)")
     p.add_argument("--joint-states", action="store_true",
                    help="live: bridge /joint_states too (the simulator then encodes it at every step; "
                         "/arm/state already carries the angles)")
@@ -141,11 +145,11 @@ class ViewerNode:
 
 
 def start_live(host: str, port: int, scene_rate: float = _viewer.SCENE_RATE, joint_states: bool = False,
-               goals: bool = True, name: str = "adaptive_reach_viewer"):
+               goals: bool = True, name: str = "adaptive_reach_viewer", state_rate: float = _viewer.STATE_RATE):
     """(ViewerServer, ViewerNode) of the live bridge, in a context rclpy.init() made; spin node.node."""
     holder = {}
     server = _viewer.ViewerServer(host, port, on_goal=(lambda x, y, f: holder["node"].publish_goal(x, y, f))
-                                  if goals else None, scene_rate=scene_rate)
+                                  if goals else None, scene_rate=scene_rate, state_rate=state_rate)
     try:
         holder["node"] = ViewerNode(server, joint_states=joint_states, goals=goals, name=name)
     except BaseException:
@@ -166,6 +170,7 @@ def run(args) -> int:
     number("--port", args.port, 0, 65535, integer=True, meaning="0: any free port")
     number("--rate", args.rate, 0, low_open=True)
     number("--scene-rate", args.scene_rate, 0, meaning="0: every state")
+    number("--state-rate", args.state_rate, 0, meaning="0: every state")
     number("--count", args.count, 0, integer=True, meaning="0: until Ctrl-C")
     why = _viewer.available()
     if why:
@@ -215,7 +220,8 @@ def _run_live(args) -> int:
     init_for_command()
     server = node = executor = None
     try:
-        server, node = start_live(args.host, args.port, args.scene_rate, args.joint_states, not args.no_goals)
+        server, node = start_live(args.host, args.port, args.scene_rate, args.joint_states, not args.no_goals,
+                                  state_rate=args.state_rate)
         executor = make_executor("events")
         executor.add_node(node.node)
         print(f"view: Foxglove WebSocket server on {server.url} bridging the live system (ROS_DOMAIN_ID "

@@ -58,8 +58,10 @@ TUNER_SCHEMA = {
 }
 #: schema names a client's goal channel may carry (ROS 2 and ROS 1 spellings, as Foxglove sends them)
 POINT_STAMPED = ("geometry_msgs/msg/PointStamped", "geometry_msgs/PointStamped")
-#: the scene is redrawn at most this often (Hz) by default; every state still goes out on /arm/state
+#: the scene is redrawn at most this often (Hz) by default
 SCENE_RATE = 50.0
+#: /arm/state goes out at most this often (Hz) by default (the realtime loop's 100 Hz passes whole)
+STATE_RATE = 200.0
 #: hand positions kept in the trail of the running episode
 TRAIL_POINTS = 2000
 #: gap (s) between two bag files laid end to end on the playback timeline
@@ -219,7 +221,7 @@ class ViewerServer:
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, name: str = "adaptive_reach",
                  on_goal: Optional[Callable[[float, float, str], str]] = None,
                  playback_range: Optional[tuple[int, int]] = None, scene_rate: float = SCENE_RATE,
-                 l1: Optional[float] = None, goal_radius: Optional[float] = None):
+                 state_rate: float = STATE_RATE, l1: Optional[float] = None, goal_radius: Optional[float] = None):
         why = available()
         if why:
             raise ViewerError(why)
@@ -230,7 +232,8 @@ class ViewerServer:
         p = ArmParams()
         self.scene = Scene(p.l1 if l1 is None else l1, p.goal_radius if goal_radius is None else goal_radius)
         self.scene_period_ns = int(1e9 / scene_rate) if scene_rate > 0 else 0
-        self._last_scene_ns = None
+        self.state_period_ns = int(1e9 / state_rate) if state_rate > 0 else 0
+        self._last_scene_ns = self._last_state_ns = None
         self._scene_key = None
         self.on_goal = on_goal
         #: called with the topic at each client subscription (the live bridge re-sends latched values)
@@ -297,22 +300,30 @@ class ViewerServer:
         self.channel(topic, msgtype).log(bytes(data), log_time=log_time)
 
     def state(self, data: bytes, log_time: Optional[int] = None, decoded: Optional[dict] = None) -> None:
-        """An ArmState: forwarded as it is, and the scene redrawn (at most scene_rate Hz, and at every
-        change of episode or of in_goal) while a client watches it."""
-        self._channels["/arm/state"].log(bytes(data), log_time=log_time)
-        if not self._scene_channel.has_sinks():
+        """An ArmState: forwarded as it is at most state_rate Hz, and the scene redrawn at most scene_rate
+        Hz while a client watches it; both at every change of episode or of in_goal, so the first and
+        the last state of an episode always go out.  (A lockstep loop runs at thousands of steps per
+        second: no viewer draws that, and sending it costs the machine the loop runs on.)"""
+        t = log_time if log_time is not None else time.time_ns()
+        watch_state = self._channels["/arm/state"].has_sinks()
+        watch_scene = self._scene_channel.has_sinks()
+        if not (watch_state or watch_scene):
             return
         from arm_sim import cdr
         st = decoded if decoded is not None else cdr.decode_arm_state(data)
-        t = log_time if log_time is not None else time.time_ns()
         key = (int(st["episode_id"]), bool(st["in_goal"]))
-        if (self._last_scene_ns is not None and key == self._scene_key and
-                0 <= t - self._last_scene_ns < self.scene_period_ns):
-            # not drawn, but the trail keeps every hand position
-            self.scene.update(st)
+        changed = key != self._scene_key
+        self._scene_key = key
+        if watch_state and (changed or self._last_state_ns is None or
+                            not 0 <= t - self._last_state_ns < self.state_period_ns):
+            self._last_state_ns = t
+            self._channels["/arm/state"].log(bytes(data), log_time=log_time)
+        if not watch_scene:
             return
-        self._last_scene_ns, self._scene_key = t, key
-        self._scene_channel.log(self.scene.update(st), log_time=log_time)
+        scene = self.scene.update(st)       # the trail keeps every hand position, drawn or not
+        if changed or self._last_scene_ns is None or not 0 <= t - self._last_scene_ns < self.scene_period_ns:
+            self._last_scene_ns = t
+            self._scene_channel.log(scene, log_time=log_time)
 
     def tuner_feedback(self, goal_id: str, iteration: int, best_cost: float, mean_cost: float, elapsed: float,
                        log_time: Optional[int] = None) -> None:
@@ -551,7 +562,7 @@ class Playback:
 
 
 def serve_bags(paths, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, speed: float = 1.0,
-               autoplay: bool = True, scene_rate: float = SCENE_RATE) -> tuple[ViewerServer, Playback]:
+               autoplay: bool = True, scene_rate: float = SCENE_RATE, state_rate: float = 0.0) -> tuple[ViewerServer, Playback]:
     """A server playing the bags (Playback started); close the server when done."""
     timeline = load_bags([Path(p) for p in paths])
     l1 = None
@@ -561,7 +572,7 @@ def serve_bags(paths, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, speed:
             break
     viewer = ViewerServer(host, port, name="adaptive_reach bags", on_goal=None,
                           playback_range=(timeline.start, max(timeline.end, timeline.start + 1)),
-                          scene_rate=scene_rate, l1=l1)
+                          scene_rate=scene_rate, state_rate=state_rate, l1=l1)
     for topic, msgtype in {m[1]: m[2] for m in timeline.messages}.items():
         viewer.channel(topic, msgtype)          # every channel advertised before the first message
     playback = Playback(viewer, timeline, speed=speed, autoplay=autoplay).start()

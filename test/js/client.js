@@ -168,3 +168,4 @@ client.on("error", (e) => { out({ event: "error", error: String(e && e.message ?
 client.on("close", () => finish(goalSent || !goal ? 0 : 3));
 
 setTimeout(() => finish(untilResult ? 2 : 0), seconds * 1000);
+process.on("SIGTERM", () => finish(0));
