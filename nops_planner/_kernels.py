@@ -35,7 +35,8 @@ N_PP = 20
 
 F_TOL_REL, F_TOL_ABS, F_TOL_GRAD, F_REG_INIT, F_REG_MIN, F_REG_MAX, F_REG_FACTOR = 0, 1, 2, 3, 4, 5, 6
 F_ARMIJO, F_QP_TOL, F_AL_GROWTH, F_AL_PMAX, F_AL_SHRINK, F_CTOL, F_BARRIER = 7, 8, 9, 10, 11, 12, 13
-N_FS = 14
+F_HS0 = 14           # F_HS0 .. F_HS0 + 3: the terminal residual scale diag(S)
+N_FS = 18
 S_MAX_IT, S_QP_MAX_IT, S_AL_MAX_OUTER, S_MAX_TOTAL, S_SUBSTEPS = 0, 1, 2, 3, 4
 N_SI = 5
 
@@ -772,3 +773,23 @@ def summarize(pp, X, U, N, tx, ty, out):
     out[4] = reach
     out[5] = alpha * effort - (beta * gamma ** (N - 1) if reached else 0.0)
     out[6] = alpha * eff_reach - beta * gamma ** (reach - 1) if reach > 0 else alpha * effort
+
+
+@njit(cache=True, nogil=True)
+def solve_batch(pp, G, fs, si, alphas, x0, xt, qlo, qhi, targets, n_steps, n_pad, disc, scale,
+                U, mult, pen, X, K, info, summary):
+    """solve_al and summarize for P problems in one call (padded arrays, problem p uses its first
+    n_steps[p] steps): x0, xt (P, 4), qlo, qhi, targets (P, 2), n_steps (P,), disc (n_pad,) the
+    discount gamma^k dt_c, scale (P,) E_s; U (P, n_pad, 6), mult (P, 4), pen (P, 1) in and out;
+    X (P, n_pad+1, 4), K (P, n_pad, 6, 4), info (P, N_INFO), summary (P, 7) written."""
+    hs = np.empty(NX)
+    for i in range(NX):
+        hs[i] = fs[F_HS0 + i]
+    for p in range(n_steps.size):
+        n = n_steps[p]
+        wu = disc[:n] / scale[p]
+        Xp = X[p, :n + 1]
+        Up = U[p, :n]
+        solve_al(pp, G, fs, si, alphas, x0[p], n, n_pad, wu, qlo[p], qhi[p], xt[p], hs, mult[p],
+                 pen[p], Xp, Up, K[p, :n], info[p])
+        summarize(pp, Xp, Up, n, targets[p, 0], targets[p, 1], summary[p])

@@ -357,7 +357,9 @@ def solver_constants(settings: NOPSSettings, substeps: int, warm: bool
     il = settings.ilqr_settings(warm=warm)
     fs = np.array([il.tol_rel, il.tol_abs, il.tol_grad, il.reg_init, il.reg_min, il.reg_max,
                    il.reg_factor, il.armijo, il.qp_tol, il.al_penalty_growth, il.al_penalty_max,
-                   il.al_shrink, il.constraint_tol, settings.barrier_weight], dtype=float)
+                   il.al_shrink, il.constraint_tol, settings.barrier_weight,
+                   1.0 / settings.terminal_q_scale, 1.0 / settings.terminal_q_scale,
+                   1.0 / settings.terminal_qd_scale, 1.0 / settings.terminal_qd_scale], dtype=float)
     si = np.array([il.max_iterations, il.qp_max_iterations, il.al_max_outer, il.max_total_iterations,
                    substeps], dtype=np.int64)
     assert fs.size == _kernels.N_FS and si.size == _kernels.N_SI
@@ -368,45 +370,51 @@ def solver_constants(settings: NOPSSettings, substeps: int, warm: bool
 def _solve_compiled(params: ArmParams, settings: NOPSSettings, x0: np.ndarray, targets: np.ndarray,
                     q_target: np.ndarray, n_steps: np.ndarray, effort_scale: np.ndarray,
                     warm: Sequence[Optional[WarmStart]], warm_iterations: bool) -> list[InnerResult]:
-    """solve_fixed_duration by the compiled kernels, one problem after the other.  The reference
-    solves a batch padded to its longest problem, and its gradient criterion averages over that
-    horizon: the kernels get it as n_pad, so both take the same decisions."""
+    """solve_fixed_duration by the compiled kernels (one call for the batch, the problems solved one
+    after the other).  The reference solves a batch padded to its longest problem, and its gradient
+    criterion averages over that horizon: the kernels get it as n_pad, so both take the same
+    decisions."""
     pp, G = plant_constants(params)
     fs, si, alphas, hs = solver_constants(settings, params.substeps, bool(warm_iterations))
     joint_range = allowed_range(params, settings, x0[:, 0:2], q_target)
+    P = n_steps.size
     n_pad = int(n_steps.max())
-    gamma, dt_c = params.gamma, params.dt_control
-    disc = gamma ** np.arange(n_pad) * dt_c
-    summary = np.empty(7)
-    info = np.empty(_kernels.N_INFO)
-    out = []
-    for p in range(n_steps.size):
+    disc = params.gamma ** np.arange(n_pad) * params.dt_control
+    U = np.zeros((P, n_pad, 6))
+    mult = np.zeros((P, 4))
+    pen = np.full((P, 1), settings.al_penalty_init)
+    for p, w in enumerate(warm):
         n = int(n_steps[p])
-        w = warm[p]
         if w is None:
-            U = np.full((n, 6), settings.initial_command)
-        else:
-            U = np.ascontiguousarray(resample_commands(w.commands, n))
-        mult = (np.zeros(4) if w is None or w.multipliers is None
-                else np.array(w.multipliers, dtype=float))
-        pen = np.array([settings.al_penalty_init if w is None or w.penalty is None
-                        else float(w.penalty)])
-        xt = np.array([q_target[p, 0], q_target[p, 1], 0.0, 0.0])
-        wu = disc[:n] / effort_scale[p]
-        X = np.empty((n + 1, 4))
-        K = np.empty((n, 6, 4))
-        _kernels.solve_al(pp, G, fs, si, alphas, x0[p], n, n_pad, wu, joint_range.lower[p],
-                          joint_range.upper[p], xt, hs, mult, pen, X, U, K, info)
-        _kernels.summarize(pp, X, U, n, targets[p, 0], targets[p, 1], summary)
-        reach_step = int(summary[4]) or None
-        plan_objective, episode_objective = float(summary[5]), float(summary[6])
-        objective = episode_objective if settings.duration_objective == "episode" else plan_objective
+            U[p, :n] = settings.initial_command
+            continue
+        U[p, :n] = resample_commands(w.commands, n)
+        if w.multipliers is not None:
+            mult[p] = w.multipliers
+        if w.penalty is not None:
+            pen[p, 0] = w.penalty
+    xt = np.zeros((P, 4))
+    xt[:, 0:2] = q_target
+    X = np.zeros((P, n_pad + 1, 4))
+    K = np.zeros((P, n_pad, 6, 4))
+    info = np.empty((P, _kernels.N_INFO))
+    summary = np.empty((P, 7))
+    _kernels.solve_batch(pp, G, fs, si, alphas, np.ascontiguousarray(x0), xt,
+                         np.ascontiguousarray(joint_range.lower),
+                         np.ascontiguousarray(joint_range.upper), np.ascontiguousarray(targets),
+                         n_steps.astype(np.int64), n_pad, disc, effort_scale, U, mult, pen, X, K,
+                         info, summary)
+    episode = settings.duration_objective == "episode"
+    out = []
+    for p in range(P):
+        n = int(n_steps[p])
+        sm, inf = summary[p].tolist(), info[p].tolist()
         out.append(InnerResult(
-            n_steps=n, commands=U, states=X, gains=K, effort=float(summary[0]),
-            objective=objective, plan_objective=plan_objective, episode_objective=episode_objective,
-            reach_step=reach_step, cost=float(info[_kernels.I_COST]),
-            iterations=int(info[_kernels.I_ITER]), converged=bool(info[_kernels.I_CONV]),
-            reached=bool(summary[1]), terminal_distance=float(summary[2]),
-            terminal_speed=float(summary[3]), residual_norm=float(info[_kernels.I_HNORM]),
-            multipliers=mult, penalty=float(pen[0]), effort_scale=float(effort_scale[p])))
+            n_steps=n, commands=U[p, :n], states=X[p, :n + 1], gains=K[p, :n], effort=sm[0],
+            objective=sm[6] if episode else sm[5], plan_objective=sm[5], episode_objective=sm[6],
+            reach_step=int(sm[4]) or None, cost=inf[_kernels.I_COST],
+            iterations=int(inf[_kernels.I_ITER]), converged=bool(inf[_kernels.I_CONV]),
+            reached=bool(sm[1]), terminal_distance=sm[2], terminal_speed=sm[3],
+            residual_norm=inf[_kernels.I_HNORM], multipliers=mult[p], penalty=float(pen[p, 0]),
+            effort_scale=float(effort_scale[p])))
     return out

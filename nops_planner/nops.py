@@ -33,8 +33,9 @@ from arm_sim.params import ArmParams
 from arm_sim.plant import PlantState, control_step, hand_position, inverse_kinematics, start_state
 from arm_sim.task import check_targets, episode_cost, in_goal
 
-from . import arm_model
-from .inner import InnerResult, WarmStart, estimate_effort, solve_fixed_duration
+from . import _kernels, arm_model
+from .inner import (InnerResult, WarmStart, estimate_effort, plant_constants, solve_fixed_duration,
+                    uses_compiled)
 from .settings import NOPSSettings
 
 #: The effort scale E_s of a search is the estimate for a movement of this many control steps (0.5 s).
@@ -42,6 +43,7 @@ EFFORT_SCALE_STEPS = 50
 #: A re-planning candidate replaces the shifted plan's step count only if better by this fraction of J.
 REPLAN_TIE_RTOL = 1e-7
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+_ZERO_COMMAND = np.zeros(6)
 
 __all__ = ["DurationResult", "NOPSPlanner", "NOPSResult", "NOPSSettings", "optimal_duration",
            "relabel"]
@@ -314,8 +316,7 @@ class NOPSPlanner:
         t0 = time.perf_counter()
         p, s = self.params, self.settings
         ep.last_iterations = 0
-        if s.coast_check and bool(in_goal(p, control_step(p, state, np.zeros((1, 6))),
-                                          ep.target[None, :])[0]):
+        if s.coast_check and self._coasts_into_goal(state, ep.target):
             # Coasting one step enters G: reward now at zero effort, the best possible outcome.
             u = np.zeros(6)
             ep.last_planned_duration = 0.0
@@ -345,6 +346,18 @@ class NOPSPlanner:
         ep.step += 1
         ep.solve_time_s += time.perf_counter() - t0
         return u
+
+    def _coasts_into_goal(self, state: PlantState, target: np.ndarray) -> bool:
+        """True if one control step of zero commands from state enters G (compiled when the
+        compiled backend applies: numpy's per-call overhead is most of a re-plan's otherwise)."""
+        p = self.params
+        if uses_compiled(p, self.settings):
+            pp, G = plant_constants(p)
+            x = np.concatenate([state.q[0], state.qd[0]])
+            out = np.empty(4)
+            _kernels.step(pp, G, p.substeps, x, _ZERO_COMMAND, out)
+            return bool(_kernels.in_goal(pp, out, float(target[0]), float(target[1])))
+        return bool(in_goal(p, control_step(p, state, np.zeros((1, 6))), target[None, :])[0])
 
     def _search(self, x: np.ndarray, remaining: int) -> None:
         """Full duration search from x (the first command, or a plan that ran out)."""

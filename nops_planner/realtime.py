@@ -73,6 +73,9 @@ class DeadlinePlanner:
         return self.planner.plan
 
     def command(self, state: PlantState, step: int) -> np.ndarray:
+        # The plan a miss falls back on is the last one finished when the state arrived (a re-plan
+        # finishing between the deadline and the fallback must not change which plan that is).
+        snapshot = self._last_plan()
         own = self._future is None
         if own:
             self._future = self._pool.submit(self._compute, state.copy(), int(step))
@@ -80,23 +83,30 @@ class DeadlinePlanner:
             u = self._future.result(timeout=self.deadline)
             self._future = None
             if not own:
-                # A late re-plan from an earlier state: its command is stale for this one.
+                # A late re-plan from an earlier state: its command is stale for this one; the
+                # plan it made is the freshest there is.
                 self.misses += 1
                 return self.fallback(state, step)
             self.fresh += 1
             return u
         except cf.TimeoutError:
             self.misses += 1
-            return self.fallback(state, step)
+            return self.fallback(state, step, snapshot)
 
-    def fallback(self, state: PlantState, step: int) -> np.ndarray:
-        """The last plan's command for this step with its feedback gain (zeros if none or past its end)."""
+    def _last_plan(self):
+        """(plan, step of its index 0) of the last finished plan, or None."""
         with self._lock:
-            if self._plan is None:
-                if self.planner.plan is None:
-                    return np.zeros(6)
+            if self._plan is None and self.planner.plan is not None:
                 self._plan = (self.planner.plan, 0)
-            plan, step0 = self._plan
+            return self._plan
+
+    def fallback(self, state: PlantState, step: int, plan_at=None) -> np.ndarray:
+        """The last plan's command for this step with its feedback gain (zeros if none or past its
+        end); plan_at: the (plan, step of its index 0) to use instead of the last finished one."""
+        plan_at = plan_at if plan_at is not None else self._last_plan()
+        if plan_at is None:
+            return np.zeros(6)
+        plan, step0 = plan_at
         i = step - step0
         if i < 0 or i >= plan.n_steps:
             return np.zeros(6)

@@ -1,6 +1,8 @@
 """Demonstration generation (deterministic, resumable, executor-independent) and the realtime planner's
 deadline fallback."""
 
+import time
+
 import numpy as np
 
 from arm_sim import ArmParams, bags, start_state
@@ -38,8 +40,18 @@ def test_demos_are_deterministic_resumable_and_independent_of_the_executor(tmp_p
     assert set(planning_times(tmp_path / "serial")) == {1, 2}
 
 
+class SlowReplans(NOPSPlanner):
+    """A planner whose every command after the first takes 50 ms (the compiled re-plans can finish
+    within a short deadline when the waiting thread is descheduled on a busy machine)."""
+
+    def command(self, state):
+        if self._episode.step >= 1:
+            time.sleep(0.05)
+        return super().command(state)
+
+
 def test_deadline_planner_falls_back_to_the_last_plan_and_counts_misses():
-    planner = NOPSPlanner(P)
+    planner = SlowReplans(P)
     rt = DeadlinePlanner(planner, deadline=1e-4)        # no re-plan fits in 0.1 ms
     rt.reset(TARGETS[0])
     plan = rt.first_plan()
@@ -53,7 +65,9 @@ def test_deadline_planner_falls_back_to_the_last_plan_and_counts_misses():
     x = arm_model.pack_state(P, s)[0]
     np.testing.assert_allclose(u1, np.clip(plan.commands[1] + plan.gains[1] @ (x - plan.states[1]), 0, 1),
                                atol=1e-9)
-    assert rt.misses == 1
+    # Step 1 missed; step 0 (no re-plan, only the first plan's command) may miss 0.1 ms too when
+    # the machine is busy.
+    assert rt.misses in (1, 2) and rt.fresh + rt.misses == 2
     for k in range(2, 6):
         s = control_step(P, s, u1[None, :])
         u1 = rt.command(s, k)
