@@ -271,3 +271,21 @@ def test_live_episode_is_seen_and_a_published_goal_starts_it(js_client, ros_cont
     versions = by_topic(lines, "/policy/version")          # latched on ROS: re-sent to a late client
     assert versions and versions[-1]["data"] == result["policy_version"]
     assert os.path.isdir(tmp_path / "bags")
+
+
+def test_the_shipped_layout_shows_only_channels_the_viewer_serves():
+    layout = json.loads((ROOT / "config" / "foxglove_layout.json").read_text())
+    served = set(viewer.CDR_TOPICS) | {viewer.SCENE_TOPIC, viewer.TUNER_TOPIC}
+    cfg = layout["configById"]
+    kinds = {key.split("!")[0] for key in cfg}
+    assert {"3D", "Plot", "RawMessages", "Publish"} <= kinds
+    used = [p["value"] for c in cfg.values() for p in c.get("paths", [])]
+    used += [c["xAxisPath"]["value"] for c in cfg.values() if "xAxisPath" in c]
+    used += [c["topicPath"] for c in cfg.values() if "topicPath" in c]
+    used += list(cfg["3D!arm"]["topics"])
+    for path in used:
+        assert path.split(".")[0] in served, path
+    publish = cfg["Publish!goal"]
+    assert publish["datatype"] in viewer.POINT_STAMPED
+    assert viewer.parse_point_stamped("json", publish["value"].encode())[:2] == (0.0, 0.45)
+    assert layout["layout"]
