@@ -261,8 +261,9 @@ def run(args) -> int:
             trainings.close()
 
     _stage(5, n, "experiment 1: NOPS and the policies on L and T, maps, paths and speeds")
+    default = _shipped_default(root)
     res["experiment1"], timing["policy_per_trajectory_s"] = _experiment1(p, pi0, pid, L, T, nops, prof, out,
-                                                                         workspace=pws)
+                                                                         workspace=pws, default=default)
 
     _stage(6, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['exp2_iterations']} iterations each)")
     res["experiment2"], timing["tuning_exp2_s"] = _experiment2(p, pid, pi0, sets, nops, prof, args.seed, out,
@@ -372,7 +373,16 @@ def _submit_trainings(trainings, root, prof, seed, dagger_dirs):
     return dirs
 
 
-def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None):
+def _shipped_default(root: Path):
+    """The live system's default policy (xcsf_policy.DEFAULT_POLICY, shipped, trained by
+    `train --profile workspace`), evaluated beside the run's own trainings; None if absent."""
+    from xcsf_policy import DEFAULT_POLICY
+    from xcsf_policy.policy import XCSFPolicy
+    path = root / DEFAULT_POLICY
+    return XCSFPolicy.load(path) if path.exists() else None
+
+
+def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None, default=None):
     from arm_sim import rollout
     from reach_cli.evaluation import evaluate_policy, workspace_grid
     from reach_cli.plots import paths_and_speeds, performance_map
@@ -381,6 +391,7 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None):
         exp1["nops_T"] = _strip(nops["T"])
     episodes = {}
     policies = [("pi0", pi0), ("dagger", pid)] + ([("workspace", workspace)] if workspace is not None else [])
+    policies += [("default", default)] if default is not None else []
     for name, pol in policies:
         for tname, tg in (("L", L), ("T", T)):
             ev = evaluate_policy(pol, tg, record=tname == "L")   # paths and speeds are drawn for L only
@@ -590,8 +601,10 @@ def _report(r: dict) -> str:
     nops_t_label = "NOPS" if nt.get("complete") else f"NOPS (on {nt.get('n', 0)} of 94 targets)"
     for key, label in (("nops_L", "NOPS"), ("pi0_L", "pi_theta0 (plain cloning, the paper)"),
                        ("dagger_L", "DAgger policy"), ("workspace_L", "workspace policy (ours)"),
+                       ("default_L", "the shipped default policy (train --profile workspace)"),
                        ("nops_T", nops_t_label), ("pi0_T", "pi_theta0"), ("dagger_T", "DAgger policy"),
-                       ("workspace_T", "workspace policy (T held out)")):
+                       ("workspace_T", "workspace policy (T held out)"),
+                       ("default_T", "the shipped default policy (T held out)")):
         if key in e1:
             ratio = e1[key].get("J_vs_nops", 1.0 if key.startswith("nops") else float("nan"))
             gap = e1[key].get("J_gap_to_nops", 0.0 if key.startswith("nops") else float("nan"))
@@ -602,6 +615,10 @@ def _report(r: dict) -> str:
               "while both are negative, i.e. most targets reached); J − NOPS J: the gap (> 0 = worse). On the "
               "targets NOPS was run on.", "",
               "![pi0 map](map_pi0.png) ![DAgger map](map_dagger.png)", ""]
+    if "default_T" in e1:
+        lines += ["The shipped default policy (policies/pi_workspace.npz) is trained by `adaptive-reach train "
+                  "--profile workspace` (docs/workspace_policy.md), not in this run.", "",
+                  "![default map](map_default.png)", ""]
     if nt.get("complete"):
         lines += ["![NOPS map](map_nops.png)", ""]
     lines += ["![DAgger minus pi0](map_dagger_minus_pi0.png)", "", "![paths](paths_speeds.png)", "",

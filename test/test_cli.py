@@ -121,6 +121,9 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     assert ws and [r["round"] for r in ws] == list(range(len(ws))) and sum(r["chosen"] for r in ws) == 1
     assert {"L", "W", "T"} <= set(ws[0]) and ws[0]["W"]["n"] == 80 and ws[0]["T"]["n"] == 94
     assert {"workspace_L", "workspace_T"} <= set(d["experiment1"])
+    # the shipped default policy beside the run's own trainings
+    assert d["experiment1"]["default_L"]["success"] == 1.0 and d["experiment1"]["default_T"]["n"] == 94
+    assert (out / "map_default.png").exists() and "shipped default" in (out / "report.md").read_text()
     assert {f"{m}_{t}" for m in ("lceps", "lceps-protected", "lceps-share", "lceps-exclusive", "gceps",
                                  "lceps-protected-from-workspace") for t in "AB"} | {"nops"} == set(d["experiment2"])
     assert d["experiment2"]["lceps-protected-from-workspace_B"]["start"] == "workspace"
