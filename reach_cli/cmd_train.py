@@ -1,7 +1,8 @@
 """adaptive-reach train --bags bags/demos_L [MORE ...] [--out FILE] [--force]
 [--profile default|paper|workspace] [--iterations N] [--condense N] [--members N] [--population N]
-[--inputs absolute|relative] [--velocity-bound V] [--seed S] [--dagger ROUNDS]: an XCSF policy from
-demonstration bags (optionally DAgger rounds on the demonstrations' targets).
+[--inputs absolute|relative] [--velocity-bound V] [--seed S] [--dagger ROUNDS | --workspace-dagger
+ROUNDS]: an XCSF policy from demonstration bags (optionally DAgger rounds on the demonstrations'
+targets, or over the whole workspace with retraining).
 
 The workspace profile is the recipe of the shipped default policy (docs/workspace_policy.md):
 relative inputs, velocities normalised by 2 rad/s, 8 learners from independent seeds, each
@@ -53,6 +54,12 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the learner (default: 0)")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: the planner relabels the states the policy visits (default: 0)")
+    p.add_argument("--workspace-dagger", type=int, default=0, metavar="ROUNDS",
+                   help="DAgger over the whole workspace: each round labels the states the policy visits on "
+                        "fresh uniform targets and retrains the profile's recipe from scratch on everything; "
+                        "the round best on the validation set V is kept (default: 0)")
+    p.add_argument("--targets-per-round", type=int, default=300,
+                   help="--workspace-dagger: fresh targets per round (default: 300)")
     p.add_argument("--jobs", type=int, default=None, help="relabelling worker processes")
     p.add_argument("--relabel-out", default=None, help="where relabelled episode bags go")
     p.add_argument("--max-states", type=int, default=400, help="DAgger: states relabelled per round at most (default: 400)")
@@ -78,6 +85,10 @@ def run(args) -> int:
     for name in ("iterations", "population", "jobs", "max_states"):
         number(f"--{name.replace('_', '-')}", getattr(args, name), 1, integer=True)
     number("--dagger", args.dagger, 0, integer=True)
+    number("--workspace-dagger", args.workspace_dagger, 0, integer=True)
+    number("--targets-per-round", args.targets_per_round, 1, integer=True)
+    if args.dagger and args.workspace_dagger:
+        raise ValueError("--dagger and --workspace-dagger are two different loops: give one")
     number("--seed", args.seed, 0, integer=True)
     number("--error-gain", args.error_gain, 0, low_open=True)
     number("--velocity-bound", args.velocity_bound, 0, low_open=True)
@@ -97,7 +108,24 @@ def run(args) -> int:
     settings = dataclasses.replace(profile_settings(args.profile), **overrides)
     xp = xcsf_params_for(args.profile, max_population=args.population)
     rng = np.random.default_rng(args.seed)
-    if args.dagger > 0:
+    if args.workspace_dagger > 0:
+        from arm_sim.parallel import default_jobs
+        from xcsf_policy.dagger import run_workspace_dagger
+
+        def report_ws(r, policy):
+            print(f"  round {r['round']}: success on V {100 * r['success_V']:.0f} %, mean J {r['J_mean_V']:+.5f}, "
+                  f"{r['samples']} samples, {r['planner_calls']} planner calls in {r['relabel_time_s']:.1f} s, "
+                  f"trained in {r['train_time_s']:.0f} s", flush=True)
+            policy.save(f"{args.out}.round{r['round']}.npz")
+
+        policy = run_workspace_dagger(
+            p, episodes, rounds=args.workspace_dagger, targets_per_round=args.targets_per_round,
+            seed=args.seed, jobs=default_jobs() if args.jobs is None else args.jobs,
+            relabel_out=args.relabel_out or str(args.out) + ".relabelled", max_states=args.max_states,
+            profile=args.profile, on_round=report_ws, settings=settings, xcsf_params=xp,
+            iterations=args.iterations, condense=args.condense, members=args.members).policy
+        print(f"  kept round {policy.provenance['workspace_dagger_best_round']} (best success on V, then mean J)")
+    elif args.dagger > 0:
         from arm_sim.parallel import default_jobs
         from xcsf_policy.dagger import run_dagger
         def report(r, policy):

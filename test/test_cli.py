@@ -82,6 +82,21 @@ def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, 
     assert d["weighting"] == "share" and d["cem"]["elite_fraction"] == 0.5
 
 
+def test_train_workspace_dagger_writes_its_rounds_and_labels(tmp_path, capsys):
+    out = tmp_path / "ws.npz"
+    assert main(["train", "--profile", "workspace", "--bags", str(ROOT / "bags" / "demos_L"), "--out", str(out),
+                 "--workspace-dagger", "1", "--targets-per-round", "2", "--max-states", "3", "--iterations",
+                 "1000", "--condense", "200", "--members", "2", "--population", "40", "--jobs", "1"]) == 0
+    from xcsf_policy.policy import XCSFPolicy
+    pol = XCSFPolicy.load(out)
+    assert pol.provenance["profile"] == "workspace" and pol.provenance["members"] == 2
+    assert [r["round"] for r in pol.provenance["workspace_dagger"]] == [0, 1]
+    assert (tmp_path / "ws.npz.round1.npz").exists()
+    from arm_sim import bags
+    assert 0 < len(bags.read_episodes(tmp_path / "ws.npz.relabelled" / "round_01")) <= 2
+    assert "kept round" in capsys.readouterr().out
+
+
 def test_tune_threads_do_not_change_the_result(tmp_path, capsys):
     policy = ROOT / "policies" / "pi_dagger.npz"
     runs = []

@@ -4,7 +4,7 @@ in the aggregate; on a small case success does not fall after a round."""
 import numpy as np
 import pytest
 
-from arm_sim import ArmParams, bags, rollout
+from arm_sim import ArmParams, bags, make_target_sets, rollout
 from arm_sim.parallel import SerialExecutor
 from xcsf_policy.dagger import dagger_round, select_states
 from xcsf_policy.policy import samples_from_episodes, train_policy
@@ -94,3 +94,30 @@ def test_run_dagger_reports_every_round_and_keeps_the_best(small_case, tmp_path)
     keys = [(r["success_L"], -r["J_mean_L"]) for r in out.rounds]
     assert out.policy.provenance["dagger_best_round"] == keys.index(max(keys))
     assert len(bags.read_episodes(tmp_path / "relabel")) == len(out.labelled_episodes)
+
+
+def test_workspace_dagger_labels_fresh_uniform_targets_and_retrains_from_scratch(small_case, tmp_path):
+    """run_workspace_dagger: round r labels states on fresh uniform targets (never T), writes them as
+    bags, retrains the recipe from scratch on the aggregate (the same policy as train_policy on
+    those episodes and seed), and keeps the round best on V."""
+    from xcsf_policy.dagger import run_workspace_dagger, validation_targets
+    _, demos, _ = small_case
+    small = dict(iterations=2000, condense=500, members=2, xcsf_params=XCSFParams(max_population=60))
+    seen = {}
+    out = run_workspace_dagger(P, demos, rounds=1, targets_per_round=3, seed=2, jobs=1, max_states=5,
+                               relabel_out=str(tmp_path / "ws"), show=False,
+                               on_round=lambda row, pol: seen.setdefault(row["round"], pol), **small)
+    assert [r["round"] for r in out.rounds] == [0, 1]
+    assert out.rounds[0]["planner_calls"] == 0 and 0 < out.rounds[1]["planner_calls"] <= 5
+    labelled = out.labelled_episodes
+    assert labelled and all(e.labels is not None and e.labels.shape == (e.q.shape[0], 6) for e in labelled)
+    T = make_target_sets(P)["T"]
+    assert all(np.abs(T - e.target).max(axis=1).min() > 0 for e in labelled)
+    assert len(bags.read_episodes(tmp_path / "ws" / "round_01")) == len(labelled)
+    best = out.policy.provenance["workspace_dagger_best_round"]
+    keys = [(r["success_V"], -r["J_mean_V"]) for r in out.rounds]
+    assert best == keys.index(max(keys))
+    again = train_policy(P, demos + labelled, "workspace", rng=np.random.default_rng(2), **small)
+    np.testing.assert_array_equal(seen[1].get_param_vector(), again.get_param_vector())
+    assert out.policy is seen[best]
+    assert validation_targets(P).shape == (60, 2)
