@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """The workspace policy: XCSF against a plain network on the same samples, and the shipped default.
 
-Samples: exactly those the shipped workspace policy learned from (bags/demos_L, bags/demos_W and the
-DAgger labels bags/dagger_LW/round_01..03; T is never trained on).  Learners, each trained here:
+Samples: exactly those the shipped workspace policy learned from (bags/demos_L, bags/demos_W, the
+DAgger labels bags/dagger_LW/round_01..03 and the workspace labels bags/dagger_WS/round_01; T is
+never trained on).  Learners, each trained here:
   - XCSF, the paper's recipe on these samples (profile default, population 2,000, 400k iterations,
     velocities normalised by 100 rad/s): the workspace policy as it was before the workspace profile;
   - XCSF, `train --profile workspace` (velocities by 2 rad/s, condensation, 4 seeds in one
@@ -29,7 +30,8 @@ from arm_sim.task import random_workspace_targets
 from xcsf_policy.policy import (Features, PolicySettings, XCSFPolicy, samples_from_episodes,
                                 train_policy, xcsf_params_for)
 
-FOLDERS = ("demos_L", "demos_W", "dagger_LW/round_01", "dagger_LW/round_02", "dagger_LW/round_03")
+FOLDERS = ("demos_L", "demos_W", "dagger_LW/round_01", "dagger_LW/round_02", "dagger_LW/round_03",
+           "dagger_WS/round_01")
 
 
 def load_samples():
