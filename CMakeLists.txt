@@ -33,6 +33,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PolicyParameters.msg"
   "srv/ResetArm.srv"
   "srv/SavePolicy.srv"
+  "srv/ChangeArm.srv"
   "action/Reach.action"
   "action/Adapt.action"
   DEPENDENCIES std_msgs geometry_msgs action_msgs service_msgs

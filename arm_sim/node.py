@@ -3,7 +3,9 @@
 Topics: publishes /arm/state (ArmState), /joint_states (sensor_msgs/JointState), /arm/episode_result
 (EpisodeResult), /arm/refused (std_msgs/String: why a command was refused), /arm/markers
 (visualization_msgs/MarkerArray, optional); takes /arm/command (MuscleCommand).
-Services: /arm/reset (ResetArm).
+Services: /arm/reset (ResetArm), /arm/change (ChangeArm: a payload, muscle force scales, a damping
+scale; the start parameters change.payload_kg, change.force_scale, change.damping_scale set one from
+the start).  Nobody else is told: policy, planner and tuner see only the states that follow.
 Modes: realtime (a timer steps the plant at control_rate holding the latest command) and lockstep (each
 accepted command advances one control period and the new state is published: deterministic closed loops).
 Recording: every episode to its own bag (arm_sim.recorder.RecorderProcess, a child process, unless
@@ -33,10 +35,11 @@ from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
-from adaptive_reach.srv import ResetArm
+from adaptive_reach.srv import ChangeArm, ResetArm
 
 from . import cdr, convert
 from .params import ArmParams
+from .perturbation import PlantChange, parse_change
 from .plant import elbow_position
 from .simulator import Simulator, validate_command
 
@@ -69,6 +72,16 @@ class ArmSimNode(Node):
                         "death cut as aborted"))
         convert.declare_dataclass_parameters(self, ArmParams, prefix="plant.", read_only=True)
         self.params = convert.dataclass_from_parameters(self, ArmParams, prefix="plant.")
+        d("change.payload_kg", 0.0, ParameterDescriptor(
+            description="a point payload at the hand from the start [kg] (the service arm/change changes it)"))
+        d("change.force_scale", [1.0] * 6, ParameterDescriptor(
+            description="a factor per muscle on its maximal force from the start (order of "
+                        "arm_sim.MUSCLE_NAMES)"))
+        d("change.damping_scale", 1.0, ParameterDescriptor(description="a factor on the joint damping "
+                                                                      "matrix from the start"))
+        change = PlantChange(payload_kg=self.get_parameter("change.payload_kg").value,
+                             force_scale=tuple(self.get_parameter("change.force_scale").value),
+                             damping_scale=self.get_parameter("change.damping_scale").value)
         self.mode = self.get_parameter("mode").value
         if self.mode not in ("realtime", "lockstep"):
             raise ValueError(f"mode must be realtime or lockstep, got {self.mode!r}")
@@ -79,7 +92,8 @@ class ArmSimNode(Node):
                              background=bool(self.get_parameter("record_background").value),
                              on_error=lambda message: self.get_logger().error(message),
                              encode_states=True,
-                             recorder_process=bool(self.get_parameter("record_process").value))
+                             recorder_process=bool(self.get_parameter("record_process").value),
+                             change=change)
         self.markers = bool(self.get_parameter("markers").value)
         self.marker_every = max(1, int(self.get_parameter("marker_every").value))
 
@@ -92,6 +106,7 @@ class ArmSimNode(Node):
         self.create_subscription(MuscleCommand, "arm/command", self.command_callback, convert.RELIABLE,
                                  raw=True)
         self.create_service(ResetArm, "arm/reset", self.reset_callback)
+        self.create_service(ChangeArm, "arm/change", self.change_callback)
 
         self.latest = None            # realtime: (u, controller, version, fresh)
         self.tick_timer = None
@@ -112,7 +127,7 @@ class ArmSimNode(Node):
         if self.get_parameter("resume").value and bag_dir:
             self._resume(Path(bag_dir))
         self.get_logger().info(f"arm_sim ready: mode {self.mode}, muscle law {self.params.muscle_law}, "
-                               f"recording to {bag_dir or 'nowhere'}")
+                               f"plant: {change.describe()}, recording to {bag_dir or 'nowhere'}")
 
     # ---- callbacks ----
     def reset_callback(self, request, response):
@@ -149,6 +164,33 @@ class ArmSimNode(Node):
         response.episode_id = int(self.sim.episode_id)
         response.state = self._publish(report, typed=True)
         self.sim.send_records()
+        return response
+
+    def change_callback(self, request, response):
+        text = request.change.strip()
+        try:
+            if text:
+                now = self.sim.change_plant(parse_change(text))
+                response.pending = not now
+                change = self.sim.pending_change if not now else self.sim.change
+                response.message = (f"arm changed: {change.describe()}" if now else
+                                    f"arm change pending until episode {self.sim.episode_id} ends: "
+                                    f"{change.describe()}")
+                self.get_logger().warning(response.message)
+            else:
+                change = self.sim.pending_change or self.sim.change
+                response.pending = self.sim.pending_change is not None
+                response.message = f"arm: {change.describe()}"
+        except ValueError as exc:
+            response.success = False
+            response.message = f"change refused: {exc}"
+            self.get_logger().warning(response.message)
+            change = self.sim.change
+        else:
+            response.success = True
+        response.change_json = change.to_json()
+        import json
+        response.params_json = json.dumps(change.apply(self.sim.base_params).to_dict(), sort_keys=True)
         return response
 
     def command_callback(self, data: bytes):

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import bags, cdr
 from .params import ArmParams
+from .perturbation import PlantChange
 from .plant import PlantState, control_step, hand_kinematics_single, inverse_kinematics, reachable
 
 #: The GIL switch interval (s) a background recorder sets if lower than the current one: a thread waiting
@@ -298,13 +299,20 @@ class Simulator:
     not once to publish and again on the recorder's thread.
     recorder_process: with background, write the bags in a child process (arm_sim.recorder.
     RecorderProcess: the same bags, no GIL shared with the loop) instead of on a thread.
+    change: a PlantChange of the arm (arm_sim.perturbation) from the start; change_plant() changes it
+    later.  `params` is always the plant the arm runs on, `base_params` the nominal one; each episode's
+    bag records the plant it ran on (its info's params) and the change (plant_change, plant_base).
     """
 
     def __init__(self, params: ArmParams, bag_dir: Optional[str | Path] = None,
                  clock: Optional[Callable[[], int]] = None, bag_prefix: str = "sim",
                  background: bool = True, fsync: bool = False,
                  on_error: Optional[Callable[[str], None]] = None, encode_states: bool = False,
-                 recorder_process: bool = False):
+                 recorder_process: bool = False, change: Optional[PlantChange] = None):
+        self.base_params = params
+        self.change = change or PlantChange()
+        self.pending_change: Optional[PlantChange] = None
+        params = self.change.apply(params)
         self.params = params
         self.encode_states = bool(encode_states)
         self.bag_dir = Path(bag_dir) if bag_dir else None
@@ -363,6 +371,27 @@ class Simulator:
     def distance(self) -> float:
         return float(np.linalg.norm(self.hand() - self.target)) if self.running else math.nan
 
+    # ---- the plant ----
+    def change_plant(self, change: PlantChange) -> bool:
+        """Run the arm as base_params changed by change (PlantChange() restores the nominal arm).
+
+        Idle, the change holds at once; while an episode runs it waits until that episode ends, so
+        each episode (and its bag) runs on one plant.  Returns True if it holds now, False if pending.
+        """
+        if not isinstance(change, PlantChange):
+            raise ValueError(f"a plant change must be a PlantChange, got {type(change).__name__}")
+        change.apply(self.base_params)                 # a change the base cannot take fails here
+        if self.running:
+            self.pending_change = change
+            return False
+        self._set_change(change)
+        return True
+
+    def _set_change(self, change: PlantChange) -> None:
+        self.pending_change = None
+        self.change = change
+        self.params = change.apply(self.base_params)
+
     # ---- episode control ----
     def reset(self, target=None, q=None, qd=None, controller: str = "", policy_version: int = 0
               ) -> tuple[StepReport, Optional[bags.EpisodeSummary]]:
@@ -388,6 +417,7 @@ class Simulator:
             if np.any(q_arr < p.q_min_array) or np.any(q_arr > p.q_max_array):
                 raise ValueError("start angles outside the joint ranges")
         pre, closed = self._end("preempted" if new_target is not None else "cancelled")
+        p = self.params                                # a pending plant change holds from here
         self._set_state(PlantState(q_arr[None, :].copy(), qd_arr[None, :].copy(), np.zeros((1, 6))))
         self.step = 0
         self.J = self.effort = 0.0
@@ -457,6 +487,8 @@ class Simulator:
         closed = self.recorder.finish(self.clock(), summary) if self._recording else _done(summary)
         self._recording = False
         self.running = False
+        if self.pending_change is not None:
+            self._set_change(self.pending_change)
         return summary, closed
 
     def send_records(self) -> None:
@@ -497,9 +529,14 @@ class Simulator:
         name = bags.episode_dirname(f"{self.bag_prefix}_{time.strftime('%Y%m%d_%H%M%S')}",
                                     self.episode_id, self.target)
         path = self.bag_dir / name
-        self.recorder.open(path, {"controller": self.controller, "policy_version": self.policy_version,
-                                  "episode_id": self.episode_id, "target": self.target.tolist(),
-                                  "recorder": "arm_sim"}, self.clock())
+        info = {"controller": self.controller, "policy_version": self.policy_version,
+                "episode_id": self.episode_id, "target": self.target.tolist(), "recorder": "arm_sim",
+                "plant_change": self.change.to_dict()}
+        if not self.change.is_identity:
+            # The plant this episode runs on (the writer's own params are the nominal ones)
+            info["params"] = self.params.to_dict()
+            info["plant_base"] = self.base_params.to_dict()
+        self.recorder.open(path, info, self.clock())
         self._recording = True
         self.bag_path = str(path)
 

@@ -128,3 +128,123 @@ def test_changed_params_are_valid_arm_params_and_roll_out():
     L = make_target_sets(p)["L"][:3]
     res = rollout(p2, lambda s, t, r, k: np.full((s.batch, 6), 0.05), L, max_steps=5)
     assert np.all(np.isfinite(res.J))
+
+
+# ---- the simulator core and its node ----
+def _open_loop_episode(sim, target, commands):
+    sim.reset(target, controller="test")
+    for u in commands:
+        rep = sim.apply(u, "test")
+        if rep.finished is not None:
+            break
+    return sim
+
+
+def test_simulator_runs_the_changed_plant_and_records_it(tmp_path):
+    from arm_sim import bags
+    from arm_sim.plant import control_step
+    from arm_sim.simulator import Simulator
+    p = ArmParams()
+    change = PlantChange(payload_kg=0.5, damping_scale=2.0)
+    sim = Simulator(p, bag_dir=tmp_path, background=False, change=change)
+    rng = np.random.default_rng(1)
+    commands = rng.uniform(0.0, 0.3, size=(8, 6))
+    _open_loop_episode(sim, (0.0, 0.45), commands)
+    sim.end_episode("cancelled")
+    ref = start_state(p)
+    for u in commands:
+        ref = control_step(change.apply(p), ref, u[None, :])
+    np.testing.assert_allclose(sim.state.q, ref.q, atol=1e-12)
+    # An idle change holds at once; its episodes' bags record the plant and the change
+    assert sim.change_plant(PlantChange(force_scale=(0.5, 1, 1, 1, 1, 1)))
+    _open_loop_episode(sim, (0.0, 0.45), commands[:3])
+    sim.end_episode("cancelled")
+    sim.close()
+    eps = bags.read_episodes(tmp_path)
+    assert len(eps) == 2
+    assert eps[0].params() == change.apply(p)
+    assert PlantChange.from_dict(eps[0].info["plant_change"]) == change
+    assert ArmParams.from_dict(eps[0].info["plant_base"]) == p
+    assert eps[1].params().f_max[0] == pytest.approx(350.0)
+
+
+def test_a_change_during_an_episode_waits_for_its_end(tmp_path):
+    from arm_sim import bags
+    from arm_sim.simulator import Simulator
+    p = ArmParams()
+    sim = Simulator(p, bag_dir=tmp_path, background=False)
+    sim.reset((0.0, 0.45), controller="test")
+    sim.apply(np.full(6, 0.1), "test")
+    assert not sim.change_plant(PlantChange(payload_kg=1.0))
+    assert sim.params == p and sim.pending_change == PlantChange(payload_kg=1.0)
+    sim.apply(np.full(6, 0.1), "test")
+    sim.reset((0.0, 0.45), controller="test")      # pre-empts the first episode: the change holds
+    assert sim.params.m2 == pytest.approx(2.1) and sim.pending_change is None
+    sim.end_episode("cancelled")
+    assert sim.change_plant(PlantChange())          # back to the nominal arm
+    assert sim.params == p
+    sim.close()
+    eps = bags.read_episodes(tmp_path)
+    assert eps[0].params() == p and PlantChange.from_dict(eps[0].info["plant_change"]).is_identity
+    assert eps[1].params().m2 == pytest.approx(2.1)
+    with pytest.raises(ValueError, match="PlantChange"):
+        sim.change_plant({"payload_kg": 1.0})
+
+
+needs_ros = pytest.mark.skipif(not __import__("conftest").ROS, reason="rclpy or the built interfaces are absent")
+
+
+@needs_ros
+@pytest.mark.ros
+def test_the_node_changes_the_arm_by_service_and_start_parameters(ros_context, tmp_path):
+    from conftest import Spinner, make_sim, wait_for
+    from reach_cli.ros_client import RosClient
+    from adaptive_reach.srv import ChangeArm
+    from arm_sim import bags
+    from arm_sim.plant import control_step
+
+    sim = make_sim(tmp_path, **{"change.payload_kg": 0.5})
+    spin = Spinner(sim)
+    client = RosClient("test_change_client")
+    change_cli = client.node.create_client(ChangeArm, "arm/change")
+
+    def call(text):
+        req = ChangeArm.Request()
+        req.change = text
+        fut = client._call(change_cli.call_async, req)
+        assert client.wait(fut.done, 10.0)
+        return fut.result()
+
+    try:
+        assert client.wait_for_simulator(10.0)
+        assert change_cli.wait_for_service(timeout_sec=10.0)
+        now = call("")
+        assert now.success and PlantChange.from_json(now.change_json) == PlantChange(payload_kg=0.5)
+        bad = call("payload=-3")
+        assert not bad.success and "payload_kg" in bad.message
+        res = call("elbow_flexor=0.5, damping=2")
+        assert res.success and not res.pending
+        want = PlantChange(force_scale=(1, 1, 0.5, 1, 1, 1), damping_scale=2.0)
+        assert PlantChange.from_json(res.change_json) == want
+        assert ArmParams.from_dict(__import__("json").loads(res.params_json)) == want.apply(ArmParams())
+        # The episode that follows runs on the changed arm, step for step
+        r = client.reset((0.0, 0.45), controller="test")
+        ref = start_state(ArmParams())
+        for k in range(5):
+            u = np.full(6, 0.2)
+            n = len(client.states)
+            client.command(u, "test", 0, r.episode_id, k)
+            assert wait_for(lambda: len(client.states) > n and client.states[-1].step == k + 1, 5.0)
+            ref = control_step(want.apply(ArmParams()), ref, u[None, :])
+        np.testing.assert_allclose(client.states[-1].q, ref.q[0], atol=1e-12)
+        pend = call("none")
+        assert pend.success and pend.pending          # the episode still runs
+        client.reset(controller="test")               # ends it: the nominal arm from here
+        assert wait_for(lambda: sim.sim.params == ArmParams(), 5.0)
+    finally:
+        client.close()
+        spin.stop()
+        sim.shutdown()
+        sim.destroy_node()
+    eps = bags.read_episodes(tmp_path / "bags")
+    assert eps[-1].params() == want.apply(ArmParams())
