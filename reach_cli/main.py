@@ -11,8 +11,10 @@ import sys
 
 # name -> (module in reach_cli, one-line help)
 COMMANDS = {
-    "demo": ("cmd_demo", "the main job on its embedded default (what `make demo` runs)"),
-    "reproduce": ("cmd_reproduce", "the paper's pipeline from the shipped data, as a report (partial)"),
+    "demo": ("cmd_demo", "the live system over ROS: the planner and the policy node reach A, B and a few "
+                         "learning targets (what `make live-demo` runs; `make demo` runs reproduce)"),
+    "reproduce": ("cmd_reproduce", "the paper's three experiments from the shipped data, as a report "
+                                   "(what `make demo` runs: --profile quick)"),
     "plan": ("cmd_plan", "closed-loop NOPS to one target in process: plan X Y [--json FILE]"),
     "demos": ("cmd_demos", "NOPS demonstrations as bags: demos --targets L --out bags/demos_L"),
     "train": ("cmd_train", "XCSF policy from demonstration bags: train --bags B --out policies/pi0.npz"),
@@ -23,16 +25,23 @@ COMMANDS = {
     "monitor": ("cmd_monitor", "live view of episodes and policy versions"),
     "play": ("cmd_play", "replay a bag's messages onto their topics: play BAG [--rate R]"),
     "bag": ("cmd_bag", "inspect or repair episode bags: bag info|repair BAG"),
+    "identify": ("cmd_identify", "a changed arm's payload, damping and muscle force scales from bags: "
+                                 "identify BAGS... --json FILE"),
     "view": ("cmd_view", "Foxglove WebSocket view of the live system, or of bags: view [BAG ...] [--port P]"),
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="adaptive-reach", description=__doc__.splitlines()[0])
+    from reach_cli import __version__
+    from reach_cli.common import HelpFormatter
+
+    parser = argparse.ArgumentParser(prog="adaptive-reach", description=__doc__.splitlines()[0],
+                                     formatter_class=HelpFormatter)
+    parser.add_argument("--version", action="version", version=f"adaptive-reach {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         mod = importlib.import_module(f"reach_cli.{module}")
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=HelpFormatter)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser
@@ -44,11 +53,21 @@ def main(argv=None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    from reach_cli.checks import RosUnavailable, is_ros_module, ros_hint
+
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except RosUnavailable as exc:          # a command on ROS without ROS 2: one message, exit 2
+        print(exc, file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        if not is_ros_module(exc.name):
+            raise
+        print(ros_hint(args.command, str(exc)), file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError, FileExistsError) as exc:
         print(f"adaptive-reach {args.command}: error: {exc}", file=sys.stderr)
         return 1
