@@ -1,7 +1,8 @@
 """Episode bags: one reader/writer for the simulator node, demonstrations and training.
 
-An episode bag is a rosbag2 (v9) MCAP folder, zstd chunk compression, written with rosbags from CDR
-bytes, readable by rosbags, `ros2 bag` (apt Jazzy) and Foxglove.  Topics, in time order:
+An episode bag is a rosbag2 (v9) MCAP folder, zstd chunks with their CRCs, written from CDR bytes with
+the `mcap` library's Writer, readable by rosbags, `ros2 bag` (apt Jazzy) and Foxglove.  Topics, in time
+order:
 
     /arm/episode_info    std_msgs/String (JSON)       first message: format, parameters, who drives
     /arm/state           adaptive_reach/ArmState      K + 1 states (step 0 = the start)
@@ -23,13 +24,14 @@ import math
 import os
 import re
 import struct
-import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import Iterable, Optional
 
 import numpy as np
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
+from mcap.writer import Writer as McapWriter
 
 from . import cdr
 from .interfaces import typestore
@@ -111,57 +113,6 @@ def yaml_block(data, indent: int = 0) -> str:
     return "".join(out)
 
 
-class _MetadataYAML:
-    """Stands in for ruamel's YAML(typ="safe") in rosbags' Writer, which dumps the QoS of every
-    connection when it is added and metadata.yaml twice when the bag closes: ~12 ms of pure Python per
-    episode bag (20-50 ms on a busy machine), on the recorder's thread, where it holds the GIL against
-    the control loop and delays each EpisodeResult.  yaml_block writes the same documents in ~0.1 ms
-    (test/test_bags.py parses both with ruamel and compares them).
-    The Writer's close dumps {"rosbag2_bagfile_information": info} for metadata.yaml, then info itself
-    (for the MCAP file's metadata record) with the same instance: the second is the first without its
-    top line and 2 spaces of indentation, reused rather than written again (~0.2 ms less per bag)."""
-
-    _TOP = "rosbag2_bagfile_information"
-
-    def __init__(self, typ=None, pure=False):
-        self.default_flow_style = False
-        self._inner = None            # (the inner document last dumped, its text at indent 0)
-
-    def dump(self, data, stream) -> None:
-        inner = self._inner
-        if inner is not None and data is inner[0]:
-            stream.write(inner[1])
-            return
-        if isinstance(data, dict) and len(data) == 1 and isinstance(data.get(self._TOP), dict) \
-                and data[self._TOP]:
-            body = yaml_block(data[self._TOP], 2)
-            self._inner = (data[self._TOP], "".join(line[2:] for line in body.splitlines(True)))
-            stream.write(f"{self._TOP}:\n{body}")
-            return
-        stream.write(yaml_block(data))
-
-
-def _rosbags_writer():
-    """rosbags' Writer class, its metadata dumped by yaml_block (installed once, on first use)."""
-    from rosbags.rosbag2 import Writer, storage_mcap, writer as writer_module
-
-    if writer_module.YAML is not _MetadataYAML:
-        writer_module.YAML = _MetadataYAML
-    if getattr(storage_mcap, "version", None) is not _package_version:
-        # The MCAP writer names its library (f"rosbags-{version('rosbags')}") in every new bag:
-        # importlib.metadata parses the package's METADATA each time, ~0.5 ms of a ~0.9 ms bag opening
-        storage_mcap.version = _package_version
-    return Writer
-
-
-@lru_cache(maxsize=None)
-def _package_version(name: str) -> str:
-    """importlib.metadata.version, once per package and process."""
-    from importlib.metadata import version
-
-    return version(name)
-
-
 class BagError(ValueError):
     """A bag that cannot be read: corrupt, foreign, or from a newer format version."""
 
@@ -237,112 +188,123 @@ def _point(store, xy, z: float = 0.0):
 
 @lru_cache(maxsize=None)
 def _definition(msgtype: str) -> tuple[str, str]:
-    """(ros2msg definition, RIHS01 hash) of a message type, generated once per process (rosbags would
-    generate them again for every connection of every bag: ~1 ms a bag)."""
+    """(ros2msg definition, RIHS01 hash) of a message type, generated once per process rather than for
+    every connection of every bag."""
     store = typestore()
     return store.generate_msgdef(msgtype, ros_version=2)[0], store.hash_rihs01(msgtype)
 
 
-_MCAP_MESSAGE = struct.Struct("<BQHIQQ")     # opcode 0x05, record length, channel, sequence, log, publish time
-#: Where a Chunk record's uncompressed_crc field is, from the record's first byte: opcode (1), record
-#: length (8), message start and end times (8 + 8), uncompressed size (8).
-_CHUNK_CRC_AT = 33
-_CRC = struct.Struct("<I")
-#: The writers close a chunk once it holds 1 MiB; a chunk declaring more than this (uncompressed) is
-#: damaged, and is refused before anything is allocated for it.
+#: The chunk size at which the writer closes a chunk by itself (as rosbag2 and rosbags do).
+CHUNK_BYTES = 1 << 20
+#: The writers close a chunk once it holds CHUNK_BYTES; a chunk declaring more than this
+#: (uncompressed) is damaged, and is refused before anything is allocated for it.
 MAX_CHUNK_BYTES = 1 << 26
+#: rosbag2's metadata version written to metadata.yaml (Jazzy's).
+ROSBAG2_VERSION = 9
+#: The MCAP header's library field: who wrote the file.
+WRITER_LIBRARY = f"adaptive_reach episode bags {BAG_FORMAT_VERSION}; {LIBRARY_IDENTIFIER}"
 
 
-def _chunk_crc_field(storage, start: int, crc: int) -> None:
-    """Write crc into the uncompressed_crc field of the chunk record written at `start` of storage's
-    file.  rosbags' MCAP writer leaves that field 0 ("no checksum"): nothing could then tell a damaged
-    chunk from a good one."""
-    bio = storage.bio
-    end = bio.tell()
-    bio.seek(start + _CHUNK_CRC_AT)
-    bio.write(_CRC.pack(crc))
-    bio.seek(end)
+class Rosbag2McapWriter:
+    """A rosbag2 folder holding one MCAP file (the "ros2" profile), written with the `mcap`
+    library's public Writer, and its metadata.yaml: what `ros2 bag` and rosbags' Writer write for
+    the same messages (test/test_bags.py reads both with rosbags' AnyReader and compares them).
 
+    Every chunk carries the CRC-32 of its uncompressed bytes, so a reader can tell a damaged chunk
+    from a good one.  flush() closes the pending chunk and hands it to the OS: a process killed
+    after it leaves a file whose chunks up to there read back (read_bag_file, repair_bag).
+    path: the bag folder, which must not exist.  compress: zstd chunks (else uncompressed).
+    name: the MCAP file's name without .mcap (default: the folder's, as rosbag2 names it).
+    custom_data: metadata.yaml's custom_data (string values), set before close().
+    """
 
-def _close_chunk(storage) -> None:
-    """storage.close_chunk() (rosbags' McapWriter) with the chunk's CRC-32 written."""
-    crc = zlib.crc32(storage.chunk.bio.getvalue())
-    start = storage.bio.tell()
-    storage.close_chunk()
-    _chunk_crc_field(storage, start, crc)
+    def __init__(self, path: str | os.PathLike, compress: bool = True, name: str = ""):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.mkdir()                    # FileExistsError: bags are never overwritten
+        self.file = self.path / f"{name or self.path.name}.mcap"
+        self._fh = open(self.file, "xb")
+        compression = CompressionType.ZSTD if compress else CompressionType.NONE
+        self._mcap = McapWriter(self._fh, chunk_size=CHUNK_BYTES, compression=compression,
+                                enable_crcs=True)
+        self._mcap.start(profile="ros2", library=WRITER_LIBRARY)
+        self._schemas: dict[str, int] = {}
+        self._topics: list[tuple[str, str, str, int]] = []   # (topic, msgtype, RIHS01, channel)
+        self._counts: dict[int, int] = {}
+        self._start, self._end = 2**63 - 1, 0
+        self.custom_data: dict[str, str] = {}
+        self._closed = False
 
+    def add_connection(self, topic: str, msgtype: str) -> int:
+        """Register a topic of a type the typestore knows; returns its channel id."""
+        msgdef, rihs01 = _definition(msgtype)
+        schema_id = self._schemas.get(msgtype)
+        if schema_id is None:
+            schema_id = self._mcap.register_schema(msgtype, "ros2msg", msgdef.encode())
+            self._schemas[msgtype] = schema_id
+        # No QoS is recorded: rosbag2 then writes "[]" (an empty list of offered profiles).
+        cid = self._mcap.register_channel(topic, "cdr", schema_id, {"offered_qos_profiles": "[]"})
+        self._topics.append((topic, msgtype, rihs01, cid))
+        self._counts[cid] = 0
+        return cid
 
-def _has_chunks(storage) -> bool:
-    return all(hasattr(storage, a) for a in ("chunk", "close_chunk", "bio", "chunks"))
+    def write(self, channel_id: int, t_ns: int, data: bytes) -> None:
+        """One message's CDR bytes, stamped t_ns (log and publish time)."""
+        self._mcap.add_message(channel_id, t_ns, data, t_ns)
+        self._counts[channel_id] += 1
+        if t_ns < self._start:
+            self._start = t_ns
+        if t_ns > self._end:
+            self._end = t_ns
 
+    def flush(self, fsync: bool = False) -> None:
+        """Close the pending chunk (if any) and hand the file's bytes to the OS; fsync: to disk."""
+        self._mcap.flush()
+        if fsync:
+            os.fsync(self._fh.fileno())
 
-def _write_message(writer, fast: bool, conn, t_ns: int, data: bytes) -> None:
-    """One message through rosbags' Writer (or _write_mcap_message when fast), every chunk it closes
-    with its CRC."""
-    if fast:
-        return _write_mcap_message(writer, conn, t_ns, data)
-    st = getattr(writer, "storage", None)
-    if st is None or not _has_chunks(st) or st.chunk.bio.tell() + 31 + len(data) <= 2**20:
-        return writer.write(conn, t_ns, data)
-    # This message makes rosbags close the chunk after writing it: the chunk's bytes are what it holds
-    # now and this message's record.
-    crc = zlib.crc32(_MCAP_MESSAGE.pack(0x05, 22 + len(data), conn.id, 0, t_ns, t_ns) + bytes(data),
-                     zlib.crc32(st.chunk.bio.getvalue()))
-    n, start = len(st.chunks), st.bio.tell()
-    writer.write(conn, t_ns, data)
-    if len(st.chunks) > n:
-        _chunk_crc_field(st, start, crc)
+    def metadata(self) -> dict:
+        """The rosbag2_bagfile_information document of metadata.yaml (rosbag2 version 9)."""
+        count = sum(self._counts.values())
+        duration = max(0, self._end - self._start)
+        return {
+            "version": ROSBAG2_VERSION,
+            "storage_identifier": "mcap",
+            "relative_file_paths": [self.file.name],
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": self._start},
+            "message_count": count,
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": topic, "type": msgtype, "serialization_format": "cdr",
+                                    "offered_qos_profiles": [], "type_description_hash": rihs01},
+                 "message_count": self._counts[cid]}
+                for topic, msgtype, rihs01, cid in self._topics],
+            "compression_format": "",       # chunk compression is the storage's, not rosbag2's
+            "compression_mode": "",
+            "files": [{"path": self.file.name,
+                       "starting_time": {"nanoseconds_since_epoch": self._start},
+                       "duration": {"nanoseconds": duration}, "message_count": count}],
+            "custom_data": dict(self.custom_data) or None,
+            "ros_distro": "jazzy",
+        }
 
-
-def _close_writer(writer) -> None:
-    """rosbags' Writer.close() with its last pending chunk closed (with its CRC) first."""
-    st = getattr(writer, "storage", None)
-    if st is not None and _has_chunks(st) and st.chunk.bio.tell():
-        _close_chunk(st)
-    writer.close()
-
-
-def _fast_mcap(writer) -> bool:
-    """Whether _write_mcap_message may stand in for writer.write: rosbags' own MCAP storage (the
-    version pinned in requirements/python.txt) with no per-message compression."""
-    from rosbags.rosbag2.enums import CompressionMode
-    from rosbags.rosbag2.storage_mcap import McapWriter
-
-    st = getattr(writer, "storage", None)
-    return (type(st) is McapWriter and writer.compression_mode != CompressionMode.MESSAGE
-            and all(hasattr(st, a) for a in ("chunk", "channel_stats", "message_start_time",
-                                              "message_end_time", "close_chunk"))
-            and all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp")))
-
-
-def _write_mcap_message(writer, conn, t_ns: int, data: bytes) -> None:
-    """rosbags' Writer.write + McapWriter.write for a connection of this writer, the same bookkeeping
-    and the same bytes (test/test_bags.py compares whole files), without their per-message checks and
-    six small writes: ~2/3 of the recorder's time per message went there (connection lookup by
-    dataclass equality, int.to_bytes, BytesIO).  Only for writers _fast_mcap accepts."""
-    st = writer.storage
-    cid = conn.id
-    if t_ns < st.message_start_time:
-        st.message_start_time = t_ns
-    if t_ns > st.message_end_time:
-        st.message_end_time = t_ns
-    st.channel_stats[cid] += 1
-    chunk = st.chunk
-    if t_ns < chunk.message_start_time:
-        chunk.message_start_time = t_ns
-    if t_ns > chunk.message_end_time:
-        chunk.message_end_time = t_ns
-    bio = chunk.bio
-    chunk.msgs[cid].append((t_ns, bio.tell()))
-    bio.write(_MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, 0, t_ns, t_ns))
-    bio.write(data)
-    if bio.tell() > 2**20:
-        _close_chunk(st)
-    writer.counts[cid] += 1
-    if t_ns < writer.min_timestamp:
-        writer.min_timestamp = t_ns
-    if t_ns > writer.max_timestamp:
-        writer.max_timestamp = t_ns
+    def close(self) -> None:
+        """Write the last chunk, the "rosbag2" metadata record, the summary and footer, then
+        metadata.yaml (through a temporary file, so it never exists half written)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._mcap.flush()
+            info = self.metadata()
+            self._mcap.add_metadata("rosbag2", {"serialized_metadata": yaml_block(info).strip()})
+            self._mcap.finish()
+        finally:
+            self._fh.close()
+        meta = self.path / "metadata.yaml"
+        tmp = meta.with_suffix(".yaml.tmp")
+        tmp.write_text(yaml_block({"rosbag2_bagfile_information": info}), encoding="utf-8")
+        tmp.replace(meta)
 
 
 class EpisodeBagWriter:
@@ -359,28 +321,17 @@ class EpisodeBagWriter:
 
     def __init__(self, path: str | os.PathLike, params: ArmParams, info: dict,
                  flush_every: int = 50, compress: bool = True, fsync: bool = True):
-        from rosbags.rosbag2 import StoragePlugin
-        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
-
-        Writer = _rosbags_writer()
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists already; bags are never overwritten")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._store = typestore()
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-        if compress:
-            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._info = {"format": BAG_FORMAT, "format_version": BAG_FORMAT_VERSION,
                       "params": params.to_dict(), **_jsonable(info)}
-        self._writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
-        self._writer.set_custom_data("adaptive_reach.info", json.dumps(self._info, sort_keys=True))
-        self._writer.open()
-        self._conns = {}
-        for topic, msgtype in TOPICS.items():
-            msgdef, rihs01 = _definition(msgtype)
-            self._conns[topic] = self._writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01)
-        self._fast = _fast_mcap(self._writer)
+        self._writer = Rosbag2McapWriter(self.path, compress=compress)
+        self._writer.custom_data["adaptive_reach.format"] = f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}"
+        self._writer.custom_data["adaptive_reach.info"] = json.dumps(self._info, sort_keys=True)
+        self._conns = {topic: self._writer.add_connection(topic, msgtype)
+                       for topic, msgtype in TOPICS.items()}
         self._flush_every = max(1, int(flush_every))
         self.fsync = bool(fsync)
         self._since_flush = 0
@@ -396,7 +347,7 @@ class EpisodeBagWriter:
     def _write_bytes(self, topic: str, t_ns: int, data: bytes) -> None:
         """One message's CDR (states and commands: arm_sim.cdr, the same bytes as rosbags' serialiser
         in a tenth of the time; the rest through rosbags)."""
-        _write_message(self._writer, self._fast, self._conns[topic], int(t_ns), data)
+        self._writer.write(self._conns[topic], int(t_ns), data)
         self._since_flush += 1
         if self._since_flush >= self._flush_every:
             self.flush()
@@ -409,13 +360,8 @@ class EpisodeBagWriter:
     def flush(self) -> None:
         """Close the pending chunk and hand it to the OS (bio.flush), so a kill of the process loses
         nothing written before; with fsync=True also os.fsync it (survives a power loss)."""
-        storage = getattr(self._writer, "storage", None)
-        chunk = getattr(storage, "chunk", None)
-        if chunk is not None and chunk.bio.tell() and _has_chunks(storage):
-            _close_chunk(storage)
-            storage.bio.flush()
-            if self.fsync:
-                os.fsync(storage.bio.fileno())
+        if self._since_flush:
+            self._writer.flush(fsync=self.fsync)
         self._since_flush = 0
 
     # -- messages --
@@ -461,7 +407,7 @@ class EpisodeBagWriter:
         if self._closed:
             return
         self._closed = True
-        _close_writer(self._writer)
+        self._writer.close()
         if sync:
             self.sync()
 
@@ -884,6 +830,68 @@ def bag_info(path: str | os.PathLike) -> str:
     return "\n".join(lines)
 
 
+def _file_state(c: BagContents) -> str:
+    if c.damage:
+        return "DAMAGED"
+    return "cut short" if c.truncated else "complete"
+
+
+def _episode_line(e: Episode) -> str:
+    r = e.result
+    if r is None and e.labels is not None:        # relabelled states: recorded without a result
+        return f"{e.controller or '?'} {len(e.labels)} states labelled by {e.labeller or '?'}"
+    if r is None:
+        return f"{e.controller or '?'} {e.steps} steps, no result (cut)"
+    return (f"{e.controller or '?'} J={r.cost:+.5f} {'reached' if r.reached else r.outcome or 'not reached'}"
+            f" in {r.duration:.2f} s")
+
+
+def bag_summary(path: str | os.PathLike, limit: int = 10) -> str:
+    """bag_info's summary of a folder of bags: totals first (files, size, complete / cut / damaged,
+    episodes, controllers, reached, J and durations, messages per topic), then every file that is
+    cut or damaged, then one line for each of the first `limit` files.  One bag file: its whole
+    bag_info listing."""
+    files = find_bag_files(path)
+    if len(files) == 1:
+        return bag_info(path)
+    contents = [read_bag_file(f) for f in files]
+    states = [_file_state(c) for c in contents]
+    size = sum(f.stat().st_size for f in files)
+    episodes = [e for c in contents for e in c.episodes]
+    done = [e for e in episodes if e.result is not None]
+    controllers: dict[str, int] = {}
+    for e in episodes:
+        controllers[e.controller or "?"] = controllers.get(e.controller or "?", 0) + 1
+    topics: dict[str, int] = {}
+    for c in contents:
+        for t, n in c.topic_counts.items():
+            topics[t] = topics.get(t, 0) + n
+    lines = [f"{path}: {len(files)} bag files, {size / 2**20:.1f} MiB; {states.count('complete')} complete, "
+             f"{states.count('cut short')} cut short, {states.count('DAMAGED')} damaged",
+             f"  episodes: {len(episodes)}, {len(done)} with a result, "
+             f"{sum(e.result.reached for e in done)} reached, "
+             f"{sum(len(e.labels) for e in episodes if e.labels is not None):,} labelled states; "
+             "controllers: " + ", ".join(f"{k} ({n})" for k, n in sorted(controllers.items()))]
+    if done:
+        J = np.array([e.result.cost for e in done])
+        d = np.array([e.result.duration for e in done])
+        lines.append(f"  J: mean {J.mean():+.5f}, min {J.min():+.5f}, max {J.max():+.5f}; duration: mean "
+                     f"{d.mean():.2f} s, max {d.max():.2f} s")
+    lines.append("  messages: " + ", ".join(f"{t} {n:,}" for t, n in sorted(topics.items())))
+    bad = [(f, c, st) for f, c, st in zip(files, contents, states) if st != "complete"]
+    for f, c, st in bad:
+        lines.append(f"  {st}: {f} ({(c.damage[0] if c.damage else c.error)[:160]})")
+    shown = files[:max(0, int(limit))]
+    if shown:
+        lines.append(f"{'first ' + str(len(shown)) + ' of ' if len(shown) < len(files) else ''}"
+                     f"{len(files)} bag files (--verbose: every file, topic and episode):")
+    for f, c, st in zip(shown, contents, states):
+        eps = "; ".join(f"episode {e.episode_id}: {_episode_line(e)}" for e in c.episodes[:2])
+        more = f" (+{len(c.episodes) - 2} more)" if len(c.episodes) > 2 else ""
+        lines.append(f"  {f.parent.name if f.parent != Path(path) else f.name}  {st}  {eps}{more}")
+    return "\n".join(lines)
+
+
 def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None) -> Path:
     """Rewrite a cut, index-less or damaged bag as a complete rosbag2 folder holding every readable
     message (a damaged chunk's messages are lost; everything else is kept).
@@ -893,10 +901,6 @@ def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None)
     original and moves the folder it replaces to <name>.orig.2, .3, ...: nothing is deleted).
     Returns the repaired folder.
     """
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
-
-    Writer = _rosbags_writer()
     path = Path(path)
     folder = path.parent if path.is_file() else path
     files = find_bag_files(path)
@@ -912,27 +916,24 @@ def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None)
     if target.exists():
         raise FileExistsError(f"{target} exists already")
     store = typestore()
-    writer = Writer(target, version=9, storage_plugin=StoragePlugin.MCAP)
-    writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    # In place, the file gets the folder's final name (the temporary folder is renamed to it).
+    writer = Rosbag2McapWriter(target, compress=True, name=folder.name if in_place else "")
     if info_json:
-        writer.set_custom_data("adaptive_reach.info", info_json)
-        writer.set_custom_data("adaptive_reach.format", f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}")
-    writer.open()
+        writer.custom_data["adaptive_reach.info"] = info_json
+        writer.custom_data["adaptive_reach.format"] = f"{BAG_FORMAT}/{BAG_FORMAT_VERSION}"
     conns = {}
-    fast = _fast_mcap(writer)
-    for c in contents:
-        for topic, msgtype, t_ns, data in c.raw:
-            if topic not in conns:
-                if msgtype in TOPICS.values():
-                    msgdef, rihs01 = _definition(msgtype)
-                    conns[topic] = writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01)
-                elif msgtype in store.types:
-                    conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-                else:
-                    conns[topic] = None        # a channel whose schema was lost: nothing to write it with
-            if conns[topic] is not None:
-                _write_message(writer, fast, conns[topic], t_ns, data)
-    _close_writer(writer)
+    try:
+        for c in contents:
+            for topic, msgtype, t_ns, data in c.raw:
+                if topic not in conns:
+                    # A channel whose schema was lost or is foreign to the typestore: nothing to
+                    # write it with.
+                    known = msgtype in store.types
+                    conns[topic] = writer.add_connection(topic, msgtype) if known else None
+                if conns[topic] is not None:
+                    writer.write(conns[topic], t_ns, data)
+    finally:
+        writer.close()
     if in_place:
         final = folder
         backup = folder.with_name(folder.name + ".orig")
@@ -942,11 +943,6 @@ def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None)
             n += 1
         folder.rename(backup)
         target.rename(final)
-        # The new folder's mcap is named after the temporary folder: give it the folder's name.
-        for f in final.glob("*.mcap"):
-            f.rename(final / f"{final.name}.mcap")
-        meta = final / "metadata.yaml"
-        meta.write_text(meta.read_text(encoding="utf-8").replace(target.name, final.name), encoding="utf-8")
         return final
     return target
 

@@ -194,67 +194,114 @@ def test_metadata_yaml_reads_back_as_written():
     assert YAML(typ="safe").load(bags.yaml_block(data)) == data
 
 
-def test_metadata_dumped_twice_at_close_is_written_once_and_both_copies_agree(tmp_path, episodes):
-    """rosbags' Writer dumps metadata.yaml's document and then its inner part (the MCAP file's
-    "rosbag2" metadata record) with one YAML instance: bags._MetadataYAML reuses the first text for
-    the second; both must be what yaml_block writes for each document."""
-    from io import StringIO
-
-    inner = {"version": 9, "relative_file_paths": ["a.mcap"], "custom_data": {"k": "v: w"},
-             "topics_with_message_count": [{"topic_metadata": {"name": "/t"}, "message_count": 3}]}
-    y = bags._MetadataYAML(typ="safe")
-    first, second = StringIO(), StringIO()
-    y.dump({"rosbag2_bagfile_information": inner}, first)
-    y.dump(inner, second)
-    assert first.getvalue() == bags.yaml_block({"rosbag2_bagfile_information": inner})
-    assert second.getvalue() == bags.yaml_block(inner)
-    other = dict(inner, version=8)          # another document of the same instance: written anew
-    third = StringIO()
-    y.dump(other, third)
-    assert third.getvalue() == bags.yaml_block(other)
+def test_metadata_record_in_the_mcap_file_is_metadata_yaml(tmp_path, episodes):
+    """The MCAP file's "rosbag2" metadata record holds metadata.yaml's document (as rosbag2 writes it),
+    so a lone .mcap file still says what its folder held."""
+    from ruamel.yaml import YAML
 
     path = bags.write_episode(tmp_path / "ep", P, episodes[0])
-    from ruamel.yaml import YAML
     meta = YAML(typ="safe").load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     with open(next(path.glob("*.mcap")), "rb") as fh:
         record = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}["rosbag2"]
     assert YAML(typ="safe").load(record["serialized_metadata"]) == meta
     assert record["serialized_metadata"] == bags.yaml_block(meta).strip()
+    assert meta["message_count"] == sum(t["message_count"] for t in meta["topics_with_message_count"])
+    assert meta["relative_file_paths"] == ["ep.mcap"] and meta["storage_identifier"] == "mcap"
 
 
-def test_bags_name_the_rosbags_version_without_parsing_package_metadata_each_time(tmp_path, episodes):
-    from importlib.metadata import version
-    bags.write_episode(tmp_path / "a", P, episodes[0])
-    bags._package_version.cache_clear()
-    bags.write_episode(tmp_path / "b", P, episodes[0])
-    bags.write_episode(tmp_path / "c", P, episodes[0])
-    assert bags._package_version.cache_info().misses == 1
-    with open(next((tmp_path / "c").glob("*.mcap")), "rb") as fh:
-        assert make_reader(fh).get_header().library == f"rosbags-{version('rosbags')}"
+def test_bags_name_their_writer_in_the_mcap_header(tmp_path, episodes):
+    path = bags.write_episode(tmp_path / "a", P, episodes[0])
+    with open(next(path.glob("*.mcap")), "rb") as fh:
+        header = make_reader(fh).get_header()
+    assert header.profile == "ros2" and header.library == bags.WRITER_LIBRARY
+    assert "mcap-python" in header.library
 
 
-def test_fast_message_writes_give_the_files_rosbags_writes(tmp_path, episodes, monkeypatch):
-    """EpisodeBagWriter writes messages to rosbags' MCAP storage directly (bags._write_mcap_message):
-    the files must be byte for byte those of rosbags' Writer.write, chunking and index included."""
+def test_writing_bags_changes_no_library_state(tmp_path, episodes):
+    """Bags go through public APIs only: no module global of rosbags or mcap is replaced."""
+    import mcap.writer
+    import rosbags.rosbag2.storage_mcap as storage_mcap
+    import rosbags.rosbag2.writer as rosbags_writer
+
+    def globals_of(*modules):
+        return [(m.__name__, k, id(v)) for m in modules for k, v in sorted(vars(m).items())]
+
+    before = globals_of(storage_mcap, rosbags_writer, mcap.writer)
+    bags.write_episode(tmp_path / "a", P, episodes[1])
+    bags.repair_bag(tmp_path / "a")
+    assert globals_of(storage_mcap, rosbags_writer, mcap.writer) == before
+
+
+def _rosbags_copy(src, dst):
+    """The messages of bag folder src written again with rosbags' public Writer into dst."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+    from ruamel.yaml import YAML
+
+    meta = YAML(typ="safe").load((src / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    types = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"]
+             for t in meta["topics_with_message_count"]}
+    writer = Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    for k, v in meta["custom_data"].items():
+        writer.set_custom_data(k, v)
+    writer.open()
+    store = bags.typestore()
+    conns = {topic: writer.add_connection(topic, msgtype, typestore=store) for topic, msgtype in types.items()}
+    for f in sorted(src.glob("*.mcap")):
+        for topic, _, t_ns, data in bags.read_bag_file(f, keep_raw=True).raw:
+            writer.write(conns[topic], t_ns, data)
+    writer.close()
+    return dst
+
+
+def test_bags_hold_what_rosbags_writer_writes_for_the_same_messages(tmp_path, episodes):
+    """metadata.yaml, schemas, channels and messages as rosbags' own Writer writes them (its
+    ros_distro aside), read back by rosbags' AnyReader; small chunks too (the recorder's flush_every),
+    every chunk with its CRC."""
+    import zlib
+
+    import zstandard
+    from rosbags.highlevel import AnyReader
+    from ruamel.yaml import YAML
+
     e = episodes[1]                                      # with labels: every topic
-    real_write, real_fast = bags._write_mcap_message, bags._fast_mcap
-    fast = bags.write_episode(tmp_path / "fast" / "ep", P, e)
-    calls = []
-    monkeypatch.setattr(bags, "_write_mcap_message", lambda *a: calls.append(a))   # must not be used
-    monkeypatch.setattr(bags, "_fast_mcap", lambda writer: False)
-    slow = bags.write_episode(tmp_path / "slow" / "ep", P, e)
-    assert not calls
-    assert (fast / "ep.mcap").read_bytes() == (slow / "ep.mcap").read_bytes()
-    assert (fast / "metadata.yaml").read_text() == (slow / "metadata.yaml").read_text()
-    # Small chunks too (the recorder's flush_every), and a flush left pending at close.
-    monkeypatch.setattr(bags, "_write_mcap_message", real_write)
-    for name, fast_ok in (("fast2", True), ("slow2", False)):
-        monkeypatch.setattr(bags, "_fast_mcap", real_fast if fast_ok else (lambda w: False))
-        with bags.EpisodeBagWriter(tmp_path / name / "ep", P, {"episode_id": 3, "target": [0.1, 0.4]},
-                                   flush_every=5, fsync=False) as w:
-            w.info(1)
-            for k in range(23):
-                w.state(10 + k, k, e.q[k], e.qd[k], e.a[k], e.hand[k], e.hand_velocity[k], False)
-                w.command(10 + k, k, e.u[k], "test", 2)
-    assert (tmp_path / "fast2/ep/ep.mcap").read_bytes() == (tmp_path / "slow2/ep/ep.mcap").read_bytes()
-    assert bags.read_episodes(tmp_path / "fast2")[0].q.shape == (23, 2)
+    ours = [bags.write_episode(tmp_path / "ours" / "ep", P, e)]
+    with bags.EpisodeBagWriter(tmp_path / "ours" / "small", P, {"episode_id": 3, "target": [0.1, 0.4]},
+                               flush_every=5, fsync=False) as w:
+        w.info(1)
+        for k in range(23):
+            w.state(10 + k, k, e.q[k], e.qd[k], e.a[k], e.hand[k], e.hand_velocity[k], False)
+            w.command(10 + k, k, e.u[k], "test", 2)
+    ours.append(tmp_path / "ours" / "small")
+    for path in ours:
+        theirs = _rosbags_copy(path, tmp_path / "theirs" / path.name)
+        docs = [YAML(typ="safe").load((p / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+                for p in (path, theirs)]
+        assert docs[0].pop("ros_distro") == "jazzy" and docs[1].pop("ros_distro") == "rosbags"
+        assert docs[0] == docs[1]
+        summaries = []
+        for p in (path, theirs):
+            with open(next(p.glob("*.mcap")), "rb") as fh:
+                s = make_reader(fh).get_summary()
+            summaries.append(([(c.topic, c.message_encoding, c.metadata, s.schemas[c.schema_id].name,
+                                s.schemas[c.schema_id].encoding, s.schemas[c.schema_id].data)
+                               for c in s.channels.values()],
+                              {k: n for k, n in s.statistics.channel_message_counts.items() if n}))
+        assert summaries[0] == summaries[1]
+        read = []
+        for p in (path, theirs):
+            with AnyReader([p]) as reader:
+                read.append([(c.topic, c.msgtype, c.digest, t, bytes(raw)) for c, t, raw in reader.messages()])
+        assert read[0] == read[1] and len(read[0]) == docs[0]["message_count"]
+        with open(next(path.glob("*.mcap")), "rb") as fh:
+            messages = list(make_reader(fh, validate_crcs=True).iter_messages())
+        assert len(messages) == docs[0]["message_count"]
+        from mcap.records import Chunk
+        from mcap.stream_reader import StreamReader
+        with open(next(path.glob("*.mcap")), "rb") as fh:
+            found = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+        assert len(found) > (1 if path.name == "small" else 0)
+        for c in found:
+            assert c.uncompressed_crc == zlib.crc32(zstandard.decompress(c.data, c.uncompressed_size)) != 0
+    assert bags.read_episodes(ours[1])[0].q.shape == (23, 2)
