@@ -56,7 +56,7 @@ def ros_hint(command: str, reason: str) -> str:
             "  With apt's ROS 2 Jazzy: `source /opt/ros/jazzy/setup.bash`, build this package with "
             "`colcon build` and `source install/setup.bash`.\n"
             "  Without ROS these commands work: reproduce, plan, demos, train, evaluate, tune, bag, "
-            "view BAG.")
+            "identify, view BAG.")
 
 
 def require_ros(command: str) -> None:

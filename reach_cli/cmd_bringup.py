@@ -1,7 +1,8 @@
 """adaptive-reach bringup: the live system, its four nodes in child processes (Ctrl-C stops them all).
 
 Simulator (realtime by default), NOPS planner, XCSF policy with the shipped policy, CEPS tuner in online
-mode; their logs go to <bag-dir>/logs.  The process layout is what measured best for the mode
+mode; their logs go to <bag-dir>/logs (bag-dir: bags/live of the repository, or of ~/.local/share/
+adaptive_reach outside a checkout: reach_cli.common.data_root).  The process layout is what measured best for the mode
 (benchmarks/bench_ros_loop.py): in lockstep the simulator and the policy node share one process
 (arm_sim.compose, "arm_sim+xcsf_policy": 1.5-2x the steps/s of two processes), in realtime each node has
 its own (fewer missed deadlines at 100 Hz, and a crash or stall of one node cannot take or hold the
@@ -33,7 +34,10 @@ def add_arguments(p) -> None:
     p.add_argument("--mode", default="realtime", choices=["realtime", "lockstep"], help="simulator mode")
     p.add_argument("--policy", default=DEFAULT_POLICY,
                    help=f"policy file (policy node and tuner; default: {DEFAULT_POLICY})")
-    p.add_argument("--bag-dir", default="bags/live", help="episode bags of the live system")
+    from reach_cli.common import data_root
+    p.add_argument("--bag-dir", default=str(data_root() / "bags" / "live"),
+                   help="episode bags of the live system; the nodes' logs go to its logs/ folder, tuned "
+                        "policy versions to policies/versions two levels above it")
     p.add_argument("--no-tuner", action="store_true", help="do not start the tuner")
     p.add_argument("--loopback", action="store_true", help="keep DDS on this machine (as the tests do)")
     p.add_argument("--duration", type=float, default=0.0,
@@ -140,6 +144,8 @@ def run(args) -> int:
 
     from reach_cli.checks import number
     from reach_cli.processes import MAX_RESTARTS, Supervisor
+    from reach_cli.checks import require_ros
+    require_ros("bringup")             # before any node starts: one message, not a traceback per node
     number("--duration", args.duration, 0, meaning="seconds, 0: until Ctrl-C")
     max_restarts = MAX_RESTARTS if args.max_restarts is None else args.max_restarts
     number("--max-restarts", max_restarts, 0, integer=True, meaning="deaths in a row")

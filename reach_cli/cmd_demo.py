@@ -1,4 +1,4 @@
-"""adaptive-reach demo: what exists of the main job, run end to end over ROS.
+"""adaptive-reach demo (`make live-demo`): the live system over ROS, end to end.
 
 Brings up the simulator (lockstep), the NOPS planner and the XCSF policy nodes as child processes,
 reaches A and B with the planner and a few learning targets with the shipped policy, all over ROS topics
@@ -15,13 +15,17 @@ from pathlib import Path
 
 def add_arguments(p) -> None:
     from xcsf_policy import DEFAULT_POLICY
-    p.add_argument("--bag-dir", default="bags/demo", help="where the demo's episode bags go")
+    from reach_cli.common import data_root
+    p.add_argument("--bag-dir", default=str(data_root() / "bags" / "demo"),
+                   help="where the demo's episode bags (in a folder per run) and the nodes' logs go")
     p.add_argument("--policy", default=DEFAULT_POLICY,
                    help=f"policy file for the policy node (default: {DEFAULT_POLICY})")
     p.add_argument("--policy-targets", type=int, default=5, help="learning targets reached by the policy")
 
 
 def run(args) -> int:
+    from reach_cli.checks import require_ros
+    require_ros("demo")                # before any node starts: one message, not a traceback per node
     import rclpy
 
     from arm_sim import ArmParams, bags, make_target_sets

@@ -11,9 +11,44 @@ import math
 import sys
 
 
+#: Exit codes by how the episode ended (docs/commands.md): 0 only when it reached.
+EXIT_REACHED, EXIT_FAILED, EXIT_NOT_REACHED, EXIT_PREEMPTED = 0, 1, 3, 4
+#: What to try when an episode did not reach, by its outcome.
+HINTS = {
+    "timeout": "the episode ran to its time limit without reaching the target: the policy does not "
+               "cover it well yet. `--controller nops` has the planner drive; with the tuner running "
+               "(bringup's default), `--topic` queues the target for adaptation",
+    "preempted": "another goal or a reset ended the episode first (is another client sending goals?)",
+    "cancelled": "the episode was cancelled before it ended (a reset, or another client)",
+}
+
+
+def exit_code(outcome: str) -> int:
+    """0 reached; 3 ended without reaching (the time limit); 4 pre-empted or cancelled; 1 otherwise
+    (aborted: the simulator was lost)."""
+    if outcome == "reached":
+        return EXIT_REACHED
+    if outcome in ("timeout", "time_limit"):
+        return EXIT_NOT_REACHED
+    if outcome in ("preempted", "cancelled"):
+        return EXIT_PREEMPTED
+    return EXIT_FAILED
+
+
+def _finish(r) -> int:
+    """Print the episode (and, unless it reached, why and what to try); its exit code."""
+    print(describe(r))
+    code = exit_code(r.outcome)
+    if code != EXIT_REACHED:
+        hint = HINTS.get("timeout" if r.outcome == "time_limit" else r.outcome,
+                         "the episode did not end normally (see the simulator's log)")
+        print(f"goal: not reached ({r.outcome}): {hint}", file=sys.stderr)
+    return code
+
+
 def add_arguments(p) -> None:
-    p.add_argument("x", type=float)
-    p.add_argument("y", type=float)
+    p.add_argument("x", type=float, help="target x in m (shoulder at the origin; the arm starts at 0.30)")
+    p.add_argument("y", type=float, help="target y in m (the arm starts at 0.50)")
     p.add_argument("--controller", default="policy", choices=["policy", "nops"],
                    help="the node that drives the episode (default: policy)")
     p.add_argument("--topic", action="store_true", help="publish on /goal instead of a Reach goal")
@@ -31,8 +66,9 @@ def describe(r) -> str:
 
 def run(args) -> int:
     """The goal, with every way it can end as a line and an exit code, no traceback: 0 the episode
-    ended (reached or timed out), 1 refused or failed, 124 no result in --timeout (the goal
-    cancelled), 130 Ctrl-C or SIGTERM (the goal cancelled)."""
+    reached, 3 it ended at its time limit without reaching, 4 pre-empted or cancelled (each with a
+    hint on stderr), 1 refused or failed, 124 no result in --timeout (the goal cancelled), 130
+    Ctrl-C or SIGTERM (the goal cancelled)."""
     import rclpy
 
     from arm_sim import ArmParams
@@ -82,12 +118,10 @@ def _run(args, client, target) -> int:
                                        for r in client.results[n:]), args.timeout):
             raise TimeoutError("no episode result for the goal")
         r = [r for r in client.results[n:] if r.controller == "policy"][-1]
-        print(describe(r))
-        return 0 if r.outcome in ("reached", "timeout") else 1
+        return _finish(r)
     if not client.wait_for_simulator(10.0):
         raise RuntimeError("the arm_sim node is not running (is bringup running?)")
     ok, res = client.reach(target, controller=args.controller, timeout=args.timeout)
     if not ok:
         raise ValueError(f"the {args.controller} node refused the goal ({res})")
-    print(describe(res.result))
-    return 0
+    return _finish(res.result)

@@ -9,7 +9,11 @@ def add_arguments(p) -> None:
     p.add_argument("x", type=float, help="target x (m)")
     p.add_argument("y", type=float, help="target y (m)")
     p.add_argument("--json", help="write the episode (commands, hand path, parameters) here")
-    p.add_argument("--replan-every", type=int, default=None, help="re-plan every N control steps")
+    # The planner's defaults are not imported here (nops_planner takes ~0.7 s to import, every
+    # command would pay it); test/test_cli.py checks these texts against NOPSSettings.
+    p.add_argument("--replan-every", type=int, default=None,
+                   help="re-plan every N control steps, feedback on the plan in between (default: 1, "
+                        "every step: NOPSSettings.replan_every)")
     p.add_argument("--backend", choices=("compiled", "numpy"), default=None,
                    help="inner solver: compiled (numba, the default) or numpy (the reference)")
 

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from conftest import ROOT
-from reach_cli.main import main
+from helpers import ROOT, run_without_ros
+from reach_cli.main import build_parser, main
 
 
 def test_plan_json_holds_the_contract_fields(tmp_path, capsys):
@@ -244,3 +244,194 @@ def test_a_lost_result_is_asked_for_again_once_the_goal_is_over():
     never.get_result_async = lambda: _Future()
     with pytest.raises(TimeoutError, match="not received in 0.3 s"):
         ros_client.wait_for_result(never, call, 0.3)
+
+
+def _subparsers():
+    import argparse
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return sub.choices
+
+
+def _option_help(help_text: str, option: str) -> str:
+    """The lines of --help text that describe option (its line and the indented ones after it)."""
+    lines = help_text.splitlines()
+    out = []
+    for i, line in enumerate(lines):
+        if line.strip().startswith(option + " ") or line.strip() == option or \
+                line.strip().startswith(option + ","):
+            out.append(line)
+            for nxt in lines[i + 1:]:
+                if not nxt.startswith(" " * 8):      # the next option's line, or the end
+                    break
+                out.append(nxt)
+            break
+    return " ".join(x.strip() for x in out)
+
+
+def test_every_help_shows_the_defaults_and_describes_every_argument():
+    """--help of every command: an option that takes a value and has a default says it, and every
+    argument (goal's X and Y too) has a description."""
+    missing_default, undescribed = [], []
+    for name, sub in _subparsers().items():
+        text = sub.format_help()
+        for action in sub._actions:
+            if not action.help and action.dest != "help":
+                undescribed.append(f"{name} {action.dest}")
+            if not action.option_strings or action.nargs == 0 or action.default in (None, "", []):
+                continue
+            if "default" not in _option_help(text, action.option_strings[-1]).lower():
+                missing_default.append(f"{name} {action.option_strings[-1]}")
+    assert not missing_default, missing_default
+    assert not [u for u in undescribed if not u.startswith(("reproduce ",))], undescribed
+    helps = {name: sub.format_help() for name, sub in _subparsers().items()}
+    assert "(default: policies/pi_trained.npz)" in _option_help(helps["train"], "--out")
+    assert "policies/pi_workspace.npz" in _option_help(helps["tune"], "--policy")
+    assert "default: B" in _option_help(helps["tune"], "--targets")
+    assert "default" in _option_help(helps["tune"], "--weighting")
+    assert "(default: 120)" in _option_help(helps["goal"], "--timeout")
+    assert "target x in m" in helps["goal"] and "target y in m" in helps["goal"]
+    assert "(default: realtime)" in _option_help(helps["bringup"], "--mode")
+
+
+def test_plan_help_states_the_planner_s_default_replan_interval():
+    from nops_planner.settings import NOPSSettings
+    text = _option_help(_subparsers()["plan"].format_help(), "--replan-every")
+    assert f"(default: {NOPSSettings().replan_every}," in text
+
+
+def test_version_matches_the_package_files(capsys):
+    import re
+    from reach_cli import __version__
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"adaptive-reach {__version__}"
+    assert f"<version>{__version__}</version>" in (ROOT / "package.xml").read_text()
+    assert re.search(rf'version="{re.escape(__version__)}"', (ROOT / "setup.py").read_text())
+
+
+def test_demo_and_reproduce_say_what_they_run():
+    """`make demo` runs reproduce --profile quick and `make live-demo` the live demo: the helps say so,
+    and reproduce is not labelled partial."""
+    makefile = (ROOT / "Makefile").read_text()
+    assert "\ndemo: setup\n\t@$(RUN) adaptive-reach reproduce --profile quick" in makefile
+    assert "\nlive-demo: setup\n\t@$(RUN) adaptive-reach demo\n" in makefile
+    top = build_parser().format_help()
+    subs = _subparsers()
+    demo, reproduce = subs["demo"].description, subs["reproduce"].description
+    assert "live-demo" in demo and "`make demo` runs reproduce" in demo and "ROS" in demo
+    assert "make demo" in reproduce and "--profile quick" in reproduce
+    assert "partial" not in reproduce and "partial" not in top
+
+
+def _result(outcome, reached=False):
+    from types import SimpleNamespace
+    return SimpleNamespace(episode_id=3, controller="policy", policy_version=1, outcome=outcome,
+                           target=SimpleNamespace(x=0.2, y=0.5), cost=0.001, duration=2.0, effort=0.01,
+                           final_distance=0.05, missed_deadlines=0, bag_path="bags/x", reached=reached)
+
+
+@pytest.mark.parametrize("outcome, code, hint", [
+    ("reached", 0, ""), ("timeout", 3, "time limit"), ("time_limit", 3, "time limit"),
+    ("preempted", 4, "another goal"), ("cancelled", 4, "cancelled"), ("aborted", 1, "did not end")])
+def test_goal_exits_non_zero_with_a_hint_unless_the_episode_reached(outcome, code, hint, capsys,
+                                                                   monkeypatch):
+    """goal's exit code says how the episode ended (0 only when it reached), through the whole
+    command with the ROS client stood in for."""
+    import argparse
+    from reach_cli import cmd_goal
+
+    class Client:
+        cancelled_goal = False
+
+        def wait_for_simulator(self, timeout):
+            return True
+
+        def reach(self, target, controller, timeout):
+            from types import SimpleNamespace
+            return True, SimpleNamespace(result=_result(outcome, outcome == "reached"))
+
+    args = argparse.Namespace(x=0.2, y=0.5, controller="policy", topic=False, timeout=5.0)
+    assert cmd_goal._run(args, Client(), (0.2, 0.5)) == code
+    out, err = capsys.readouterr()
+    assert f": {outcome}, J=" in out
+    if code:
+        assert f"not reached ({outcome})" in err and hint in err
+    else:
+        assert err == ""
+
+
+def test_bag_info_on_a_folder_prints_a_summary_first(capsys):
+    """`bag info` on a folder of bags: totals, then the first files; --verbose: every episode.  The
+    README's example on the shipped bags works from a fresh clone."""
+    folder = ROOT / "bags" / "demos_L"
+    assert "adaptive-reach bag info bags/demos_L" in (ROOT / "README.md").read_text()
+    assert main(["bag", "info", str(folder)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) <= 20
+    assert "50 bag files" in out[0] and "50 complete, 0 cut short, 0 damaged" in out[0]
+    assert "50 with a result, 50 reached" in out[1] and "nops (50)" in out[1]
+    assert out[2].startswith("  J: mean -0.008")
+    assert "first 10 of 50 bag files" in out[4] and sum("demo_000" in line for line in out) == 10
+    assert main(["bag", "info", str(folder), "--verbose"]) == 0
+    verbose = capsys.readouterr().out
+    assert all(f"episode {i}:" in verbose for i in range(1, 51))
+    assert main(["bag", "info", str(folder / "demo_00001_x-0015_y+0335")]) == 0
+    assert "/arm/state" in capsys.readouterr().out          # one bag: its whole listing
+    assert main(["bag", "info", str(ROOT / "bags" / "missing")]) == 1
+    assert "shipped bag folders" in capsys.readouterr().err
+
+
+def test_bag_info_summary_names_every_damaged_file(tmp_path, capsys):
+    import shutil
+    src = ROOT / "bags" / "demos_L"
+    for d in sorted(src.iterdir())[:3]:
+        shutil.copytree(d, tmp_path / d.name)
+    victim = next((tmp_path / sorted(src.iterdir())[1].name).glob("*.mcap"))
+    data = victim.read_bytes()
+    victim.write_bytes(data[:len(data) // 2])            # cut in the middle
+    assert main(["bag", "info", str(tmp_path), "--limit", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "2 complete, 1 cut short" in out and f"cut short: {victim}" in out
+    assert "first" not in out
+
+
+def test_a_command_on_ros_without_rclpy_says_what_is_missing(tmp_path):
+    """After `pip install .` into a Python without ROS 2, bringup (and goal) give one message and
+    exit 2, before any node starts: no traceback, nothing written where it was started."""
+    live = tmp_path / "data" / "live"
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    for argv in (["bringup", "--bag-dir", str(live), "--duration", "1"], ["goal", "0.2", "0.5"]):
+        r = run_without_ros(f"from reach_cli.main import main; sys.exit(main({argv!r}))", cwd=cwd)
+        assert r.returncode == 2, r.stderr
+        assert "Traceback" not in r.stderr and r.stderr.count("needs ROS 2 Jazzy") == 1, r.stderr
+        assert "No module named 'rclpy'" in r.stderr and "make setup" in r.stderr
+    assert not live.exists() and not any(cwd.iterdir())
+
+
+def test_the_live_system_s_files_go_to_a_defined_folder_not_the_working_directory(tmp_path, monkeypatch):
+    """bringup's and demo's bags and logs: under the repository (ADAPTIVE_REACH_ROOT, or the checkout
+    holding reach_cli), else under $XDG_DATA_HOME/adaptive_reach; never relative to the cwd."""
+    from reach_cli import common
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ADAPTIVE_REACH_ROOT", str(ROOT))
+    subs = _subparsers()
+    for name, leaf in (("bringup", "live"), ("demo", "demo")):
+        (action,) = [a for a in subs[name]._actions if a.dest == "bag_dir"]
+        assert action.default == str(ROOT / "bags" / leaf)
+    monkeypatch.delenv("ADAPTIVE_REACH_ROOT")
+    assert common.data_root() == ROOT                        # the checkout holding reach_cli
+    monkeypatch.setattr(common, "__file__", str(tmp_path / "site-packages" / "reach_cli" / "common.py"))
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert common.data_root() == tmp_path / "xdg" / "adaptive_reach"
+
+
+def test_every_option_is_documented_in_commands_md():
+    doc = (ROOT / "docs" / "commands.md").read_text()
+    missing = [f"{name} {o}" for name, sub in _subparsers().items() for a in sub._actions
+               for o in a.option_strings if o.startswith("--") and o != "--help" and o not in doc]
+    assert not missing, missing
+    for option in ("--replan-every", "--duration", "--bag-dir", "--relabel-out", "--verbose"):
+        assert f"`{option}" in doc, option

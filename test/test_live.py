@@ -99,7 +99,9 @@ def test_bringup_goal_and_sigkill_of_the_simulator(tmp_path):
 def _goal(env, *argv, timeout=120):
     out = subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", *argv, "--timeout", str(timeout)],
                          env=env, capture_output=True, text=True, timeout=timeout + 60, cwd=ROOT)
-    assert out.returncode == 0, out.stderr + out.stdout
+    # 0 reached; 3 the episode ran to its time limit (the policy before adaptation), with the hint
+    assert out.returncode in (0, 3), out.stderr + out.stdout
+    assert (out.returncode == 3) == ("not reached (timeout)" in out.stderr), out.stderr + out.stdout
     m = re.search(r"\((\w+) v(\d+)\).*J=([-+0-9.e]+)", out.stdout)
     assert m, out.stdout
     return m.group(1), int(m.group(2)), float(m.group(3))

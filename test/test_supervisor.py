@@ -224,8 +224,8 @@ def test_a_killed_simulator_is_restarted_and_its_cut_episode_ends_aborted(tmp_pa
         t_kill = time.monotonic()
         out, err = goal.communicate(timeout=90)
         waited = time.monotonic() - t_kill
-        assert goal.returncode == 0, out + err
-        assert "aborted" in out, out
+        assert goal.returncode == 1, out + err            # the episode did not end normally
+        assert "aborted" in out and "not reached (aborted)" in err, out + err
         assert waited < 30, waited            # not the 60 s timeout
         assert any("arm_sim (pid" in ln and "killed by signal 9" in ln for ln in lines), lines
         assert sup.restarts["arm_sim"] == 1 and sim.alive()
@@ -238,7 +238,7 @@ def test_a_killed_simulator_is_restarted_and_its_cut_episode_ends_aborted(tmp_pa
         # the next episode continues the ids
         again = subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "0.2", "0.5", "--timeout", "60"],
                                env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert again.returncode == 0, again.stdout + again.stderr
+        assert again.returncode in (0, 3), again.stdout + again.stderr     # pi0: reached or time limit
         nxt = int(re.search(r"episode (\d+)", again.stdout).group(1))
         assert nxt == cut + 1, (cut, again.stdout)
     finally:
