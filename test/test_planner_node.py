@@ -43,7 +43,10 @@ def test_reach_A_over_ros_equals_the_in_process_planner(system):
     assert r.reached and r.controller == "nops"
     assert r.steps == ref.commands.shape[0]
     assert r.cost == pytest.approx(ref.J, abs=1e-6)
-    assert feedback and feedback[-1].step >= 1 and feedback[0].distance > 0.09
+    # feedback comes at most every 50 ms of wall time; a loaded machine may send the first one late
+    assert feedback and 1 <= feedback[-1].step <= r.steps
+    assert all(0.0 <= fb.distance <= 0.2 for fb in feedback)
+    assert feedback[0].distance >= feedback[-1].distance
     ep = bags.read_episodes(r.bag_path)[0]
     np.testing.assert_allclose(ep.u, ref.commands, atol=1e-9)
 

@@ -266,7 +266,8 @@ def test_live_episode_is_seen_and_a_published_goal_starts_it(js_client, ros_cont
     assert result["controller"] == "policy"
     assert (result["target"]["x"], result["target"]["y"]) == pytest.approx(tuple(target))
     states = [s for s in by_topic(lines, "/arm/state") if s["episode_id"] == result["episode_id"]]
-    assert states and summary["counts"]["/arm/state"] >= result["steps"] // 2
+    # a lockstep episode runs faster than real time: the viewer forwards what it keeps up with
+    assert len(states) >= min(3, result["steps"])
     assert by_topic(lines, "/arm/scene")
     versions = by_topic(lines, "/policy/version")          # latched on ROS: re-sent to a late client
     assert versions and versions[-1]["data"] == result["policy_version"]

@@ -433,6 +433,29 @@ def test_predict_one_is_predict_of_one_row(trained):
     assert np.count_nonzero(np.any(batch != 0.0, axis=1)) > 30        # matched rows among them
 
 
+def test_predict_one_follows_the_conditions_after_more_learning_and_compaction(trained):
+    """predict_one's cached matching coefficients are rebuilt whenever the conditions change."""
+    rng = np.random.default_rng(16)
+    model = XCSF.from_dict(trained.to_dict(), np.random.default_rng(3))
+    X = rng.uniform(-1.2, 1.2, (200, N_IN))
+    for i in range(20):
+        model.predict_one(X[i])                       # builds the cache
+    before = model.predict(X)
+    model.fit(X, smooth_target(X) + 0.5, 3_000)     # moves, adds and deletes classifiers
+    for change in ("fit", "learn_one", "compact"):
+        if change == "learn_one":
+            model.learn_one(X[0], smooth_target(X[:1])[0] - 0.3)
+        elif change == "compact":
+            model.compact()
+        batch = model.predict(X)
+        fresh = XCSF.from_dict(model.to_dict())        # no cache: the reference
+        reference = fresh.predict(X)
+        np.testing.assert_array_equal(batch, reference)
+        for i in range(len(X)):
+            np.testing.assert_array_equal(model.predict_one(X[i]), reference[i])
+    assert not np.array_equal(before, batch)
+
+
 def test_predict_with_params_uses_each_rows_theta(trained):
     rng = np.random.default_rng(14)
     theta = trained.get_param_vector().copy()

@@ -409,6 +409,83 @@ def _weighted_prediction(x, idx, cnt, centre, W, s, fitness, out, z, dims):
         out[k] /= norm
 
 
+@njit(cache=True, inline='always')
+def f32_gemv(x, coef, phi, g, dims):
+    """g (na,) float32 = phi'(x) @ coef: one row of the GEMM of XCSF._gemm_chunks, summed here.
+
+    The float32 sums carry the same rounding-error bound as the GEMM's, so select_matching_gemm
+    applies to g unchanged. The coefficients (nq + 1, na) are read once, in order.
+    """
+    n = len(dims[0])
+    na = g.shape[0]
+    q = 0
+    for i in range(n):
+        for j in range(i, n):
+            phi[q] = x[i] * x[j]
+            q += 1
+    for i in range(n):
+        phi[q + i] = x[i]
+    phi[q + n] = 1.0
+    phi[q + n + 1] = _band_radius(x, dims)
+    for i in range(na):
+        g[i] = 0.0
+    for k in range(coef.shape[0]):
+        pk = phi[k]
+        for i in range(na):
+            g[i] += pk * coef[k, i]
+
+
+@njit(cache=True, nogil=True)
+def predict_gemv_kernel(X, coef, centre, affine, qband, W, fitness, na, thr, out, dims):
+    """predict_kernel for a few rows: each matched from its own float32 GEMV (f32_gemv)."""
+    n = X.shape[1]
+    idx = np.empty(max(na, 1), np.int64)
+    dx = np.empty(n)
+    z = np.empty(n + 1)
+    phi = np.empty(coef.shape[0], np.float32)
+    g = np.empty(na, np.float32)
+    Wf = W.reshape((1, W.size))
+    for b in range(X.shape[0]):
+        f32_gemv(X[b], coef, phi, g, dims)
+        cnt = select_matching_gemm(X[b], g, centre, affine, qband, na, thr, idx, dx, dims)
+        _weighted_prediction(X[b], idx, cnt, centre, Wf, 0, fitness, out[b], z, dims)
+
+
+@njit(cache=True, nogil=True)
+def policy_command_kernel(s, scal, relative, coef, centre, affine, qband, W, fitness, na, thr,
+                          out, dims):
+    """One policy command into out (6,) from the state s = (q1, q2, w1, w2, tx, ty).
+
+    The inputs are xcsf_policy.policy.Features.single's, in its order and scalar arithmetic
+    (scal = (l1, l2, cx, cy, hx, hy, error_gain, velocity_bound)); the prediction is
+    predict_gemv_kernel's, clipped to [0, 1]. Returns False (out untouched) if an input is not
+    finite.
+    """
+    l1, l2, cx, cy, hx, hy, gain, vb = (scal[0], scal[1], scal[2], scal[3], scal[4], scal[5],
+                                        scal[6], scal[7])
+    q1 = s[0]
+    q12 = s[0] + s[1]
+    x = np.empty(6)
+    x[0] = (s[4] - cx) / hx
+    x[1] = (s[5] - cy) / hy
+    x[2] = (l1 * math.cos(q1) + l2 * math.cos(q12) - cx) / hx
+    x[3] = (l1 * math.sin(q1) + l2 * math.sin(q12) - cy) / hy
+    x[4] = s[2] / vb
+    x[5] = s[3] / vb
+    if relative:
+        x[0] = (x[0] - x[2]) * gain
+        x[1] = (x[1] - x[3]) * gain
+    for j in range(6):
+        if not math.isfinite(x[j]):
+            return False
+    res = np.zeros((1, out.shape[0]))
+    predict_gemv_kernel(x.reshape((1, 6)), coef, centre, affine, qband, W, fitness, na, thr,
+                        res, dims)
+    for k in range(out.shape[0]):
+        out[k] = min(max(res[0, k], 0.0), 1.0)
+    return True
+
+
 @njit(cache=True, nogil=True)
 def predict_kernel(X, G, use_gemm, pop_cond, W, fitness, na, thr, out, dims):
     """Fitness-weighted prediction for each row of X (B, n) into out (B, m); W (N, m, n1)."""

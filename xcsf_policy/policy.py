@@ -33,6 +33,7 @@ from arm_sim import ArmParams, PlantState, hand_position
 from arm_sim.plant import hand_xy
 
 from . import DEFAULT_POLICY  # noqa: F401 - re-exported
+from . import _kernels as _k
 from .xcsf import XCSF, XCSFParams
 
 POLICY_FORMAT = "adaptive_reach.xcsf_policy"
@@ -206,6 +207,8 @@ class XCSFPolicy:
         self.params = params
         self.settings = settings or PolicySettings()
         self.features = Features(params, self.settings)
+        cx, cy, hx, hy, gain, vb = self.features._scalars
+        self._command_scalars = np.array([params.l1, params.l2, cx, cy, hx, hy, gain, vb])
         self.version = int(version)
         self.provenance = dict(provenance or {})
 
@@ -222,8 +225,15 @@ class XCSFPolicy:
 
     def command(self, q, qd, target) -> np.ndarray:
         """One command (6,) from q (2,), qd (2,), target (2,) (the node's per-step call)."""
-        (q1, q2), (w1, w2), (tx, ty) = (np.asarray(v, dtype=float).reshape(2).tolist()
-                                        for v in (q, qd, target))
+        s = np.concatenate([np.asarray(v, dtype=float).reshape(2) for v in (q, qd, target)])
+        args = self.model._gemv_args()
+        if args is not None:       # features, prediction and clipping in one compiled call
+            u = np.empty(6)
+            if not _k.policy_command_kernel(s, self._command_scalars, self.settings.relative,
+                                            *args, u, self.model._dims):
+                raise ValueError("X must be finite")   # XCSF.predict's own check
+            return u
+        q1, q2, w1, w2, tx, ty = s.tolist()
         x = self.features.single(q1, q2, w1, w2, tx, ty)
         if not all(map(math.isfinite, x)):
             raise ValueError("X must be finite")       # XCSF.predict's own check

@@ -282,6 +282,10 @@ class XCSF:
         self._dims = ((0,) * n, (0,) * m)  # n, m as compile-time constants of the kernels
         self._counters = np.zeros(3, dtype=np.int64)  # n_active, time, numerosity sum
         self._fp, self._ip = self._kernel_params(params)
+        # The float32 matching coefficients depend on the conditions only: built on first use
+        # after every change of them (learning, compaction), kept across predictions.
+        self._cond_epoch = 0
+        self._coef_cache = (-1, None)
 
     @staticmethod
     def _kernel_params(p: XCSFParams):
@@ -463,6 +467,7 @@ class XCSF:
         while done < iterations:
             k = min(step, iterations - done)
             order = rng.integers(0, X.shape[0], size=k)
+            self._cond_epoch += 1
             _k.learn_kernel(X, Y, order, self._pop, self._counters, fp, self._ip, rng,
                             self._dims)
             done += k
@@ -472,6 +477,7 @@ class XCSF:
     def learn_one(self, x, y, rng: Optional[np.random.Generator] = None) -> None:
         """One learning iteration on the sample x (n,), y (m,)."""
         X, Y = self._check_xy(np.reshape(x, (1, -1)), np.reshape(y, (1, -1)))
+        self._cond_epoch += 1
         _k.learn_kernel(X, Y, np.zeros(1, dtype=np.int64), self._pop, self._counters,
                         self._fp, self._ip, self._generator(rng), self._dims)
 
@@ -507,6 +513,7 @@ class XCSF:
         self._counters[_k.C_ACTIVE] = k
         self._counters[_k.C_NUMSUM] = int(self._num[:k].sum())
         _k.rebuild_caches(self._pop, k)
+        self._cond_epoch += 1
         return na - k
 
     def deletion_votes(self) -> np.ndarray:
@@ -530,6 +537,19 @@ class XCSF:
             raise ValueError("X must be finite")
         return X, single
 
+    def _f32_coefficients(self):
+        """The float32 matching coefficients (nq + 1, na) (_kernels.gemm_coefficients) of the
+        current conditions, or None when their quadratic forms are too large for float32."""
+        epoch, coef = self._coef_cache
+        na = self.n_active
+        if epoch != self._cond_epoch or (coef is not None and coef.shape[1] != na):
+            coef = None
+            if na and not np.abs(self._qform[:, :na]).max() > _k.F32_MAX_QFORM:
+                coef = np.empty((self._nq + 1, na), dtype=np.float32)
+                _k.gemm_coefficients(self._qform, self._qband, na, self._thr, coef)
+            self._coef_cache = (self._cond_epoch, coef)
+        return coef
+
     def _gemm_chunks(self, X):
         """(start, stop, G, use_gemm) row blocks, G (rows, na) float32 = phi'(X) coefficients.
 
@@ -540,12 +560,10 @@ class XCSF:
         instead (use_gemm False).
         """
         B = X.shape[0]
-        na = self.n_active
-        if B < _GEMM_MIN_ROWS or np.abs(self._qform[:, :na]).max() > _k.F32_MAX_QFORM:
+        coef = self._f32_coefficients()
+        if B < _GEMM_MIN_ROWS or coef is None:
             yield 0, B, _NO_GEMM, False
             return
-        coef = np.empty((self._nq + 1, na), dtype=np.float32)
-        _k.gemm_coefficients(self._qform, self._qband, na, self._thr, coef)
         for start in range(0, B, _CHUNK_ROWS):
             stop = min(B, start + _CHUNK_ROWS)
             phi = np.empty((stop - start, self._nq + 1), dtype=np.float32)
@@ -564,14 +582,33 @@ class XCSF:
         return out[0] if single else out
 
     def predict_one(self, x: np.ndarray) -> np.ndarray:
-        """predict for one state x (n,) float64 that the caller has checked finite and of size n: the
-        same kernel call as predict, without its batch checks (a controller's per-step call)."""
+        """predict for one state x (n,) float64 that the caller has checked finite and of size n,
+        without predict's batch checks (a controller's per-step call). The state is matched by
+        one float32 matrix-vector product with the cached coefficients and the same exact
+        selection as a batch row, so the result is predict's."""
         out = np.zeros((1, self.n_out))
         na = self.n_active
         if na:
-            _k.predict_kernel(x.reshape(1, -1), _NO_GEMM, False, self._cond, self._W, self._fitness, na,
-                              self._thr, out, self._dims)
+            coef = self._f32_coefficients()
+            if coef is None:
+                _k.predict_kernel(x.reshape(1, -1), _NO_GEMM, False, self._cond, self._W,
+                                  self._fitness, na, self._thr, out, self._dims)
+            else:
+                _k.predict_gemv_kernel(x.reshape(1, -1), coef, self._centre, self._affine,
+                                       self._qband, self._W, self._fitness, na, self._thr, out,
+                                       self._dims)
         return out[0]
+
+    def _gemv_args(self):
+        """The population arguments of _kernels.predict_gemv_kernel after its X (coef, centre,
+        affine, qband, W, fitness, na, thr), or None when the float32 matching does not apply
+        (no classifier, or quadratic forms too large): for compiled callers in this package."""
+        na = self.n_active
+        coef = self._f32_coefficients() if na else None
+        if coef is None:
+            return None
+        return (coef, self._centre, self._affine, self._qband, self._W, self._fitness, na,
+                self._thr)
 
     def predict_with_params(self, X, thetas, sample_index, fixed=None) -> np.ndarray:
         """Prediction (B, m) where row b of X (B, n) uses theta = thetas[sample_index[b]].
