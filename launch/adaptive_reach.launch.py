@@ -11,8 +11,9 @@ cut ends as aborted.
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
+from launch_ros.substitutions import FindPackageShare
 
 
 #: s before a dead node is started again
@@ -25,7 +26,10 @@ def generate_launch_description():
     bag_dir = LaunchConfiguration("bag_dir")
     return LaunchDescription([
         DeclareLaunchArgument("mode", default_value="realtime", description="simulator mode"),
-        DeclareLaunchArgument("policy_file", default_value="policies/pi_workspace.npz", description="policy file"),
+        # The shipped default policy from the package's share folder (xcsf_policy.DEFAULT_POLICY),
+        # whatever folder the launch is started from.
+        DeclareLaunchArgument("policy_file", description="policy file", default_value=PathJoinSubstitution(
+            [FindPackageShare("adaptive_reach"), "policies", "pi_workspace.npz"])),
         DeclareLaunchArgument("bag_dir", default_value="bags/live", description="episode bag folder"),
         Node(package="adaptive_reach", executable="arm_sim", name="arm_sim", output="screen",
              parameters=[{"mode": mode, "bag_dir": bag_dir, "resume": True}],

@@ -156,7 +156,10 @@ def run(args) -> int:
             domain = (env or os.environ).get("ROS_DOMAIN_ID", "0")
             raise FileExistsError(f"another system runs on ROS domain {domain} ({', '.join(found)}): both "
                                   f"would answer every goal. Stop it, use another ROS_DOMAIN_ID, or --force")
-    nodes = start_system(args.mode, args.policy, args.bag_dir, tuner=not args.no_tuner, env=env,
+    from xcsf_policy import DEFAULT_POLICY, default_policy_file
+    # The default from any folder: the repository's or the package share folder's copy.
+    policy = default_policy_file() if args.policy == DEFAULT_POLICY else args.policy
+    nodes = start_system(args.mode, policy, args.bag_dir, tuner=not args.no_tuner, env=env,
                          compose=args.compose)
     print("bringup: " + ", ".join(f"{n.name} (pid {n.pid})" for n in nodes) +
           f"; logs in {Path(args.bag_dir).resolve() / 'logs'}; Ctrl-C stops", flush=True)

@@ -36,7 +36,9 @@ def run(args) -> int:
     sets = make_target_sets(p)
     bag_dir = Path(args.bag_dir).resolve() / time.strftime("%Y%m%d_%H%M%S")
     env = loopback_env()
-    policy_file = Path(args.policy).resolve()
+    from xcsf_policy import DEFAULT_POLICY, default_policy_file
+    # The default from any folder: the repository's or the package share folder's copy.
+    policy_file = Path(default_policy_file() if args.policy == DEFAULT_POLICY else args.policy).resolve()
     print(f"[demo 1/4] starting arm_sim (lockstep), nops_planner and xcsf_policy ({policy_file.name}); "
           f"bags in {bag_dir}", flush=True)
     nodes = [NodeProcess("arm_sim", {"mode": "lockstep", "bag_dir": str(bag_dir), "idle_rate": 10.0}, env=env,

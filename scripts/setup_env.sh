@@ -46,7 +46,7 @@ fi
 
 # ---- 2. the colcon build (interfaces + Python packages + executables) ------------------------------
 src_hash="$(hash_of package.xml CMakeLists.txt msg/* srv/* action/* scripts/arm_sim scripts/nops_planner \
-  scripts/xcsf_policy scripts/ceps_tuner scripts/compose launch/* config/*)"
+  scripts/xcsf_policy scripts/ceps_tuner scripts/compose launch/* config/* policies/*.npz)"
 if [[ "${FORCE:-0}" == 1 || ! -f "$ROOT/install/.adaptive_reach_stamp" || "$(cat "$ROOT/install/.adaptive_reach_stamp")" != "$src_hash" ]]; then
   say "building the ROS package with colcon (interfaces, nodes) into install/"
   # shellcheck disable=SC1091

@@ -43,7 +43,7 @@ def test_bringup_composes_the_lockstep_loop_and_separates_the_realtime_one(monke
     started = []
 
     class Fake:
-        def __init__(self, name, params=None, env=None, log_dir=None, composed=None):
+        def __init__(self, name, params=None, env=None, log_dir=None, composed=None, restart_params=None):
             self.name, self.pid = name, 0
             started.append(name)
 
@@ -51,6 +51,8 @@ def test_bringup_composes_the_lockstep_loop_and_separates_the_realtime_one(monke
         pass
 
     monkeypatch.setattr(processes, "NodeProcess", Fake)
+    # no probe for another system: its child process's wait would meet the patched time.sleep
+    monkeypatch.setattr(cmd_bringup, "running_systems", lambda env=None, wait=2.0: [])
     monkeypatch.setattr(cmd_bringup.signal, "signal", lambda *a: None)
     monkeypatch.setattr(cmd_bringup.time, "sleep", lambda s: (_ for _ in ()).throw(Stop()))
     Fake.alive = lambda self: True

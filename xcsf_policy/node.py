@@ -33,7 +33,7 @@ from adaptive_reach.srv import SavePolicy
 from arm_sim import convert
 from arm_sim.reach_server import ReachServer
 
-from . import DEFAULT_POLICY
+from . import default_policy_file
 from .policy import PolicyFileError, XCSFPolicy
 from .runtime import PolicyRuntime
 
@@ -105,8 +105,9 @@ def latest_saved_policy(folder, min_version: int = 0, like: "XCSFPolicy | None" 
 
 
 def default_policy_path() -> str:
-    root = os.environ.get("ADAPTIVE_REACH_ROOT", os.getcwd())
-    return str(Path(root) / DEFAULT_POLICY)
+    """The policy_file parameter's default: DEFAULT_POLICY from the repository or the working
+    directory, else from the package's share folder (xcsf_policy.default_policy_file)."""
+    return default_policy_file()
 
 
 class XCSFPolicyNode(Node):
@@ -131,7 +132,7 @@ class XCSFPolicyNode(Node):
         try:
             policy = XCSFPolicy.load(path)
         except PolicyFileError as exc:
-            raise SystemExit(f"xcsf_policy: cannot start: {exc}") from None
+            raise SystemExit(f"xcsf_policy: cannot start: parameter policy_file: {exc}") from None
         if self.get_parameter("resume").value:
             floor = max(int(self.get_parameter("resume_min_version").value), policy.version + 1)
             saved, saved_path = latest_saved_policy(self.get_parameter("save_dir").value, floor, like=policy)
