@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._plant_kernels import linear_control_steps
 from .params import ArmParams
 
 
@@ -297,72 +298,16 @@ def control_step(p: ArmParams, state: PlantState, u: np.ndarray) -> PlantState:
         return state
     if state.batch == 1:
         return _control_step_single(p, state, u)
-    # Linear law: the torque is constant over the period, so the loop needs only the rigid body.
-    # The loop works in place on preallocated columns (a dozen full-batch temporaries per
-    # substep otherwise); every expression is evaluated in the order of _control_step_single.
+    # Linear law: the torque is constant over the period, so the loop needs only the rigid body;
+    # it runs compiled, row by row, in _control_step_single's arithmetic.
     k1, k2, k3 = p.inertia_constants
-    k2x2 = 2.0 * k2
-    bm = p.damping_array
-    b11, b12, b21, b22 = bm[0, 0], bm[0, 1], bm[1, 0], bm[1, 1]
-    dt = p.dt
+    (b11, b12), (b21, b22) = p.damping
+    (lo1, lo2), (hi1, hi2) = p.q_min, p.q_max
     tau = u @ p.torque_map
-    t1, t2 = tau[:, 0].copy(), tau[:, 1].copy()
-    q1, q2 = state.q[:, 0].copy(), state.q[:, 1].copy()
-    w1, w2 = state.qd[:, 0].copy(), state.qd[:, 1].copy()
-    lo1, lo2 = p.q_min
-    hi1, hi2 = p.q_max
-    c2, s2, ks, r1, r2, m12, m11, inv_det, a, b = (np.empty_like(q1) for _ in range(10))
-    below, above = np.empty(q1.shape, bool), np.empty(q1.shape, bool)
-    for _ in range(p.substeps):
-        np.cos(q2, out=c2)
-        np.sin(q2, out=s2)
-        np.multiply(k2, s2, out=ks)
-        # r1 = t1 + ks * w2 * (2.0 * w1 + w2) - b11 * w1 - b12 * w2
-        np.multiply(2.0, w1, out=a)
-        a += w2
-        np.multiply(ks, w2, out=r1)
-        r1 *= a
-        r1 += t1
-        r1 -= np.multiply(b11, w1, out=a)
-        r1 -= np.multiply(b12, w2, out=a)
-        # r2 = t2 - ks * w1 * w1 - b21 * w1 - b22 * w2
-        np.multiply(ks, w1, out=a)
-        a *= w1
-        np.subtract(t2, a, out=r2)
-        r2 -= np.multiply(b21, w1, out=a)
-        r2 -= np.multiply(b22, w2, out=a)
-        # m11 = k1 + 2 k2 c2, m12 = k3 + k2 c2, inv_det = dt / (m11 k3 - m12 m12)
-        np.multiply(k2x2, c2, out=m11)
-        m11 += k1
-        np.multiply(k2, c2, out=m12)
-        m12 += k3
-        np.multiply(m11, k3, out=inv_det)
-        inv_det -= np.multiply(m12, m12, out=a)
-        np.divide(dt, inv_det, out=inv_det)
-        # w1 += (k3 r1 - m12 r2) inv_det, w2 += (m11 r2 - m12 r1) inv_det
-        np.multiply(k3, r1, out=a)
-        a -= np.multiply(m12, r2, out=b)
-        a *= inv_det
-        w1 += a
-        np.multiply(m11, r2, out=a)
-        a -= np.multiply(m12, r1, out=b)
-        a *= inv_det
-        w2 += a
-        q1 += np.multiply(dt, w1, out=a)
-        q2 += np.multiply(dt, w2, out=a)
-        # Joint stops: clamp and zero that joint's velocity (masked copies: some arm of a large
-        # batch is usually at a stop).
-        for qj, wj, lo, hi in ((q1, w1, lo1, hi1), (q2, w2, lo2, hi2)):
-            np.less(qj, lo, out=below)
-            np.greater(qj, hi, out=above)
-            if below.any():
-                np.copyto(qj, lo, where=below)
-                np.copyto(wj, 0.0, where=below)
-            if above.any():
-                np.copyto(qj, hi, where=above)
-                np.copyto(wj, 0.0, where=above)
-    q, qd = np.empty((q1.shape[0], 2)), np.empty((q1.shape[0], 2))
-    q[:, 0], q[:, 1], qd[:, 0], qd[:, 1] = q1, q2, w1, w2
+    q, qd = np.empty((state.batch, 2)), np.empty((state.batch, 2))
+    linear_control_steps(np.ascontiguousarray(state.q, dtype=float),
+                         np.ascontiguousarray(state.qd, dtype=float), np.ascontiguousarray(tau),
+                         k1, k2, k3, b11, b12, b21, b22, p.dt, lo1, lo2, hi1, hi2, p.substeps, q, qd)
     return PlantState(q, qd, u)
 
 

@@ -307,10 +307,9 @@ def select_matching(x, d2, centre, affine, qband, na, thr, idx, dx, dims):
     qb0 = qband[0]
     qb1 = qband[1]
     cnt = 0
-    for i in range(na):  # candidates: not certainly outside (hot loop, kept free of calls)
-        if not d2[i] - thr > qb0[i] * r + qb1[i]:
-            idx[cnt] = i
-            cnt += 1
+    for i in range(na):  # candidates: not certainly outside (hot loop, free of calls and branches)
+        idx[cnt] = i
+        cnt += not d2[i] - thr > qb0[i] * r + qb1[i]
     kept = 0
     for q in range(cnt):
         i = idx[q]
@@ -327,10 +326,9 @@ def select_matching(x, d2, centre, affine, qband, na, thr, idx, dx, dims):
 def select_matching_gemm(x, g, centre, affine, qband, na, thr, idx, dx, dims):
     """Like select_matching, from a float32 GEMM row g[i] = d_i^2 - thr - band_i (f32_band)."""
     cnt = 0
-    for i in range(na):  # candidates: a sign test
-        if not g[i] > 0.0:
-            idx[cnt] = i
-            cnt += 1
+    for i in range(na):  # candidates: a sign test (branch-free: each i is written, kept if it passes)
+        idx[cnt] = i
+        cnt += not g[i] > 0.0
     r = _band_radius(x, dims)
     kept = 0
     for q in range(cnt):
