@@ -182,7 +182,7 @@ def test_bag_schemas_are_self_contained_ros2msg_with_cdr_channels_as_foxglove_re
 
 
 def test_metadata_yaml_reads_back_as_written():
-    """bags.yaml_block stands in for ruamel in rosbags' Writer: YAML must read its output as the data."""
+    """bags.yaml_block writes metadata.yaml: YAML (ruamel, as rosbags reads it) must read it as the data."""
     from ruamel.yaml import YAML
 
     data = {"rosbag2_bagfile_information": {
