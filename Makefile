@@ -3,7 +3,7 @@ SHELL := /bin/bash
 ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 RUN := cd $(ROOT) && source scripts/env.sh && source scripts/loopback.sh &&
 
-.PHONY: setup demo live-demo test test-fast bench clean distclean shell
+.PHONY: setup demo live-demo test test-fast lint bench clean distclean shell
 
 setup:
 	@bash $(ROOT)/scripts/setup_env.sh
@@ -19,8 +19,13 @@ live-demo: setup
 test: setup
 	@$(RUN) python -m pytest -q test
 
+# Everything but the tests marked slow (the live system, reproduce's smoke run, long node tests).
 test-fast: setup
 	@$(RUN) python -m pytest -q -m "not slow" test
+
+# ruff (ruff.toml). Not yet part of make test: older files still have lines over 99 columns.
+lint: setup
+	@$(RUN) ruff check .
 
 bench: setup
 	@$(RUN) for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done

@@ -585,7 +585,6 @@ def _iter_records(fh, size: int):
                    f"{left} are left: the file is cut or this length is damaged")
             return
         body = fh.read(length)
-        where = f"record at byte {pos} (opcode 0x{opcode:02x})"
         pos += _RECORD_HEAD.size + length
         if opcode == _OP_FOOTER:
             yield ("footer", None)

@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 
 from arm_sim import ArmParams, make_target_sets, rollout
 from arm_sim import bags, task
-from conftest import ROOT, sigkill_when_ready
+from helpers import ROOT, sigkill_when_ready
 
 P = ArmParams()
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from arm_sim import bags, make_target_sets, rollout
-from conftest import ROOT, needs_ros
+from helpers import ROOT, needs_ros
 
 
 def test_node_names_are_checked_before_any_ros_starts():

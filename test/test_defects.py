@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from arm_sim import ArmParams, bags, make_target_sets, rollout, task
-from conftest import ROOT
+from helpers import ROOT
 
 P = ArmParams()
 POLICY = ROOT / "policies" / "pi0.npz"
@@ -208,7 +208,7 @@ def test_train_without_out_never_overwrites_a_policy_and_help_shows_the_defaults
 
 
 # ---- the nodes -------------------------------------------------------------------------------------
-needs_ros = pytest.mark.skipif(not __import__("conftest").ROS, reason="no rclpy here")
+needs_ros = pytest.mark.skipif(not __import__("helpers").ROS, reason="no rclpy here")
 
 
 @pytest.fixture
@@ -311,7 +311,7 @@ def test_out_of_range_reach_adapt_and_reset_values_are_refused(ros_context, tmp_
     from adaptive_reach.srv import ResetArm
     from arm_sim import convert
     from ceps_tuner.node import CEPSTunerNode
-    from conftest import make_sim
+    from helpers import make_sim
     from xcsf_policy.node import XCSFPolicyNode
     pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY))])
     tuner = CEPSTunerNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY)),
@@ -409,7 +409,7 @@ def test_goal_cancels_its_episode_on_its_timeout_and_on_ctrl_c(ros_context, tmp_
     import signal
     import time
     from rclpy.parameter import Parameter
-    from conftest import Spinner, make_sim, wait_for
+    from helpers import Spinner, make_sim, wait_for
     from reach_cli.ros_client import RosClient
     from xcsf_policy.node import XCSFPolicyNode
     sim = make_sim(tmp_path, mode="realtime")
@@ -447,7 +447,7 @@ def test_goal_cancels_its_episode_on_its_timeout_and_on_ctrl_c(ros_context, tmp_
 @needs_ros
 def test_a_second_bringup_on_the_same_domain_is_refused(ros_context, tmp_path):
     import os
-    from conftest import Spinner, make_sim
+    from helpers import Spinner, make_sim
     sim = make_sim(tmp_path)
     spin = Spinner(sim)
     try:

@@ -4,7 +4,7 @@ repaired bag holds at least the messages the damaged one gave."""
 
 import sys
 
-from conftest import ROOT
+from helpers import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 

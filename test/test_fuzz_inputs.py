@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from conftest import ROOT, needs_ros
+from helpers import ROOT, needs_ros
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 pytestmark = [needs_ros, pytest.mark.ros]

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from arm_sim import bags
-from conftest import ROOT, needs_ros
+from helpers import ROOT, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 
 
 def test_play_replays_a_bag_message_for_message(ros_context, tmp_path):
     from adaptive_reach.msg import ArmState
-    from conftest import Spinner
+    from helpers import Spinner
     from reach_cli.cmd_play import play, raw_messages
     bag = sorted((ROOT / "bags" / "demos_L").iterdir())[0]
     messages = raw_messages(bag, {"/arm/state"})

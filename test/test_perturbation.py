@@ -191,13 +191,13 @@ def test_a_change_during_an_episode_waits_for_its_end(tmp_path):
         sim.change_plant({"payload_kg": 1.0})
 
 
-needs_ros = pytest.mark.skipif(not __import__("conftest").ROS, reason="rclpy or the built interfaces are absent")
+needs_ros = pytest.mark.skipif(not __import__("helpers").ROS, reason="rclpy or the built interfaces are absent")
 
 
 @needs_ros
 @pytest.mark.ros
 def test_the_node_changes_the_arm_by_service_and_start_parameters(ros_context, tmp_path):
-    from conftest import Spinner, make_sim, wait_for
+    from helpers import Spinner, make_sim, wait_for
     from reach_cli.ros_client import RosClient
     from adaptive_reach.srv import ChangeArm
     from arm_sim import bags

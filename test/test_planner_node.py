@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from arm_sim import ArmParams, bags, make_target_sets
-from conftest import Spinner, make_sim, needs_ros
+from helpers import Spinner, make_sim, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from arm_sim import ArmParams, bags, make_target_sets, rollout
-from conftest import ROOT, Spinner, make_sim, needs_ros
+from helpers import ROOT, Spinner, make_sim, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 POLICY = ROOT / "policies" / "pi0.npz"

@@ -140,7 +140,7 @@ time.sleep(60)
 def test_a_killed_simulator_leaves_the_steps_it_sent(tmp_path):
     import subprocess
     import sys
-    from conftest import ROOT
+    from helpers import ROOT
     proc = subprocess.Popen([sys.executable, "-c", KILLED_SIM.format(root=str(ROOT), path=str(tmp_path))],
                             stdout=subprocess.PIPE, text=True)
     try:

@@ -180,7 +180,7 @@ time.sleep(60)
 
 
 def test_a_killed_background_recorder_leaves_the_steps_it_was_given(tmp_path):
-    from conftest import ROOT, sigkill_when_ready
+    from helpers import ROOT, sigkill_when_ready
     sigkill_when_ready(KILLED_SIM.format(root=str(ROOT), path=str(tmp_path)))
     (folder,) = tmp_path.iterdir()
     assert not (folder / "metadata.yaml").exists()

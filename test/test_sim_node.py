@@ -8,7 +8,7 @@ import pytest
 
 from arm_sim import ArmParams, control_step, start_state
 from arm_sim import bags
-from conftest import ROS, Spinner, make_sim, needs_ros, wait_for
+from helpers import ROS, Spinner, make_sim, needs_ros, wait_for
 
 if ROS:
     from reach_cli.ros_client import RosClient

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT, needs_ros
+from helpers import ROOT, needs_ros
 from reach_cli.processes import Supervisor
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from arm_sim import make_target_sets
-from conftest import ROOT, Spinner, make_sim, needs_ros
+from helpers import ROOT, Spinner, make_sim, needs_ros
 
 pytestmark = [needs_ros, pytest.mark.ros]
 POLICY = ROOT / "policies" / "pi0.npz"

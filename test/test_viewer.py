@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, Spinner, make_sim, needs_ros
+from helpers import ROOT, Spinner, make_sim, needs_ros
 
 viewer = pytest.importorskip("reach_cli.viewer")
 pytestmark = pytest.mark.skipif(viewer.available() is not None, reason=str(viewer.available()))
