@@ -29,7 +29,7 @@ setup(
     # mcap >= 1.6: Writer.flush (chunks handed to the OS while recording); zstandard: read directly
     # to check chunks before decompressing them (arm_sim.bags).
     install_requires=["numpy>=1.24", "scipy>=1.10", "rosbags>=0.11", "mcap>=1.6", "zstandard>=0.21",
-                      "numba>=0.59"],
+                      "numba>=0.59", "threadpoolctl>=3.1"],
     extras_require={"plots": ["matplotlib>=3.7"], "peer": ["xcsf==1.5.0"], "cluster": ["dask[distributed]"]},
     entry_points={"console_scripts": ["adaptive-reach = reach_cli.main:main"]},
 )

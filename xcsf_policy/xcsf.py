@@ -44,8 +44,10 @@ parents' model re-centred on their own centre and restart the RLS gain (offsprin
 "inherit" gave 0.14).
 """
 
+import contextlib
 import dataclasses
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Optional, Sequence
@@ -60,6 +62,26 @@ FORMAT_VERSION = 1
 _GEMM_MIN_ROWS = 8  # batches at least this large match with one float32 GEMM
 _CHUNK_ROWS = 1024  # rows per GEMM chunk (bounds the (rows, na) buffer)
 _NO_GEMM = np.zeros((1, 1), dtype=np.float32)
+_blas_lock = threading.Lock()
+_blas = None
+
+
+def _one_blas_thread():
+    """A context in which BLAS runs on one thread (threadpoolctl), for the matching GEMM.
+
+    The GEMM is small (rows x ~30 x population) and called once per control step: a BLAS pool
+    that spins while another process holds a core slows it tenfold, and the callers parallelise
+    over processes (--jobs) instead.
+    """
+    global _blas
+    with _blas_lock:
+        if _blas is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+                _blas = ThreadpoolController()
+            except ImportError:
+                _blas = False
+    return _blas.limit(limits=1, user_api="blas") if _blas else contextlib.nullcontext()
 
 
 def _param(default, description, bounds=(None, None), unit="", choices=None):
@@ -568,7 +590,9 @@ class XCSF:
             stop = min(B, start + _CHUNK_ROWS)
             phi = np.empty((stop - start, self._nq + 1), dtype=np.float32)
             _k.quad_features(X[start:stop], phi, self._dims)
-            yield start, stop, phi @ coef, True
+            with _one_blas_thread():
+                g = phi @ coef
+            yield start, stop, g, True
 
     def predict(self, X) -> np.ndarray:
         """Prediction (B, m) for states X (B, n) (or (m,) for x (n,)); zeros where none match."""
