@@ -1,4 +1,5 @@
-"""Helpers shared by the sub-commands: the --help formatter, the default data folder, JSON writing."""
+"""Helpers shared by the sub-commands: the --help formatter, the default data folder, JSON
+writing."""
 
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ class HelpFormatter(argparse.HelpFormatter):
         d = action.default
         if d is None or d is argparse.SUPPRESS or d == [] or d == "" or action.nargs == 0:
             return False                  # nothing to show, or a switch (--help, store_true, ...)
-        return bool(action.option_strings) or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE)
+        optional = action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE)
+        return bool(action.option_strings) or optional
 
     def _get_help_string(self, action):
         text = action.help or ""

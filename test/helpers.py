@@ -16,8 +16,9 @@ if str(ROOT) not in sys.path:
 
 # DDS on loopback (what scripts/loopback.sh sets for make test) when pytest is started another way;
 # before rclpy loads, below.
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_loopback.xml"))
-os.environ.setdefault("FASTDDS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_loopback.xml"))
+_PROFILE = str(ROOT / "config" / "fastdds_loopback.xml")
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", _PROFILE)
+os.environ.setdefault("FASTDDS_DEFAULT_PROFILES_FILE", _PROFILE)
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
 
@@ -32,13 +33,15 @@ def _ros_available() -> bool:
 
 
 ROS = _ros_available()
-needs_ros = pytest.mark.skipif(not ROS, reason="rclpy or the built adaptive_reach interfaces are absent")
+needs_ros = pytest.mark.skipif(not ROS,
+                               reason="rclpy or the built adaptive_reach interfaces are absent")
 
 #: The top-level modules of ROS 2 a Python without ROS lacks (reach_cli.checks.ROS_MODULES).
-ROS_MODULES = ("rclpy", "adaptive_reach", "rosidl_runtime_py", "rosidl_parser", "rpyutils", "std_msgs",
-               "geometry_msgs", "sensor_msgs", "action_msgs", "builtin_interfaces", "rcl_interfaces",
-               "visualization_msgs", "ament_index_python", "unique_identifier_msgs", "service_msgs",
-               "rclpy_message_converter", "launch", "launch_ros")
+ROS_MODULES = ("rclpy", "adaptive_reach", "rosidl_runtime_py", "rosidl_parser", "rpyutils",
+               "std_msgs", "geometry_msgs", "sensor_msgs", "action_msgs", "builtin_interfaces",
+               "rcl_interfaces", "visualization_msgs", "ament_index_python",
+               "unique_identifier_msgs", "service_msgs", "rclpy_message_converter", "launch",
+               "launch_ros")
 
 _BLOCK_ROS = """
 import sys
@@ -65,8 +68,8 @@ def run_without_ros(code: str, cwd=None, timeout: float = 120.0, blocked=ROS_MOD
 class Spinner:
     """Spins an executor in a background thread while a test talks to its nodes.
 
-    The executor is the one the nodes run on in their processes (their class's `executor_kind`, else
-    events, as arm_sim.convert.run_node picks it; "single" when they disagree).
+    The executor is the one the nodes run on in their processes (their class's `executor_kind`,
+    else events, as arm_sim.convert.run_node picks it; "single" when they disagree).
     """
 
     def __init__(self, *nodes, kind=None):
@@ -89,7 +92,8 @@ class Spinner:
     def stop(self):
         self._stop.set()
         self._thread.join(timeout=5)
-        self.executor.shutdown(timeout_sec=5.0)    # bounded: a stuck callback cannot hang the teardown
+        # bounded: a stuck callback cannot hang the teardown
+        self.executor.shutdown(timeout_sec=5.0)
 
 
 def wait_for(predicate, timeout=10.0, period=0.005):
@@ -104,7 +108,8 @@ def wait_for(predicate, timeout=10.0, period=0.005):
 
 
 def sigkill_when_ready(code: str) -> None:
-    """Run `python -c code` until it prints "ready", then SIGKILL it (a recorder killed mid-episode)."""
+    """Run `python -c code` until it prints "ready", then SIGKILL it (a recorder killed
+    mid-episode)."""
     import signal
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:

@@ -1,6 +1,6 @@
-"""The cores (arm_sim's plant, task, simulator and episode I/O; xcsf_policy; ceps_tuner; nops_planner)
-import in a Python without ROS 2: every module but the ROS layer, in a child process where a
-meta-path finder refuses rclpy and the ROS message packages."""
+"""The cores (arm_sim's plant, task, simulator and episode I/O; xcsf_policy; ceps_tuner;
+nops_planner) import in a Python without ROS 2: every module but the ROS layer, in a child process
+where a meta-path finder refuses rclpy and the ROS message packages."""
 
 import json
 
@@ -45,6 +45,6 @@ def test_every_core_module_imports_without_rclpy():
 
 
 def test_the_ros_finder_does_refuse_rclpy():
-    """The check above cannot pass vacuously: in the same child, a ROS-layer module fails to import."""
+    """The check above cannot pass vacuously: in such a child a ROS-layer module fails."""
     r = run_without_ros("import arm_sim.node", cwd=ROOT)
     assert r.returncode != 0 and "No module named 'rclpy'" in r.stderr

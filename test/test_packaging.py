@@ -1,5 +1,6 @@
-"""Packaging: package.xml declares what the code imports (and nothing it does not), setup.py installs
-to share/ what CMake installs, and the default policy is found from any working directory."""
+"""Packaging: package.xml declares what the code imports (and nothing it does not), setup.py
+installs to share/ what CMake installs, and the default policy is found from any working
+directory."""
 
 import ast
 import re
@@ -19,7 +20,8 @@ DEPENDENCY_OF = {
     "launch_ros": "launch_ros", "ament_index_python": "ament_index_python",
     "numpy": "python3-numpy", "scipy": "python3-scipy", "numba": "python3-numba",
     "matplotlib": "python3-matplotlib", "zstandard": "python3-zstandard",
-    "rosbags": "python3-rosbags-pip", "mcap": "python3-mcap-pip", "foxglove": "python3-foxglove-sdk-pip",
+    "rosbags": "python3-rosbags-pip", "mcap": "python3-mcap-pip",
+    "foxglove": "python3-foxglove-sdk-pip",
 }
 PACKAGES = ("arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner", "reach_cli", "launch")
 
@@ -46,13 +48,16 @@ def test_package_xml_declares_every_dependency_the_code_imports_and_none_it_does
     declared = _declared()
     assert used - declared == set(), "imported but not declared"
     run_only = _declared(("exec_depend",))
-    assert {d for d in run_only if d in DEPENDENCY_OF.values()} - used == set(), "declared, not imported"
+    unused = {d for d in run_only if d in DEPENDENCY_OF.values()} - used
+    assert unused == set(), "declared, not imported"
     assert "std_srvs" not in declared
     # <depend>: what the interfaces (msg/, srv/, action/) are generated against
-    interfaces = re.search(r"DEPENDENCIES ([^)]*)\)", (ROOT / "CMakeLists.txt").read_text()).group(1).split()
+    cmake = (ROOT / "CMakeLists.txt").read_text()
+    interfaces = re.search(r"DEPENDENCIES ([^)]*)\)", cmake).group(1).split()
     assert _declared(("depend",)) == set(interfaces)
     text = (ROOT / "package.xml").read_text()
-    assert '<maintainer email="maintainers@adaptive-reach.org">adaptive_reach maintainers</maintainer>' in text
+    assert ('<maintainer email="maintainers@adaptive-reach.org">adaptive_reach maintainers'
+            '</maintainer>') in text
     assert {"python3-pytest", "python3-hypothesis"} <= _declared(("test_depend",))
 
 
@@ -64,7 +69,7 @@ def _setup_kwargs() -> dict:
     setuptools.setup = lambda **kw: captured.update(kw)
     try:
         import os
-        os.chdir(ROOT)                                       # its globs are relative to the checkout
+        os.chdir(ROOT)                               # its globs are relative to the checkout
         exec(code, {"__name__": "setup_py", "__file__": str(ROOT / "setup.py")})
     finally:
         setuptools.setup = real
@@ -75,7 +80,8 @@ def _setup_kwargs() -> dict:
 def test_setup_py_installs_to_share_what_cmake_installs():
     cmake = (ROOT / "CMakeLists.txt").read_text()
     cmake_dirs = set()
-    for m in re.finditer(r"install\(DIRECTORY ([^)]*?) DESTINATION share/\$\{PROJECT_NAME\}", cmake):
+    pattern = r"install\(DIRECTORY ([^)]*?) DESTINATION share/\$\{PROJECT_NAME\}"
+    for m in re.finditer(pattern, cmake):
         cmake_dirs |= set(m.group(1).split())
     assert {"launch", "config", "policies"} <= cmake_dirs
     data = {dest: files for dest, files in _setup_kwargs()["data_files"]}
@@ -92,9 +98,9 @@ def test_setup_py_installs_to_share_what_cmake_installs():
 
 
 def test_the_default_policy_is_found_from_another_working_directory(tmp_path, monkeypatch):
-    """xcsf_policy.default_policy_file (the policy node's policy_file default, bringup's and demo's):
-    from the working directory or ADAPTIVE_REACH_ROOT when it is there, else the package's share
-    folder (found through ament_index_python), else the checkout."""
+    """xcsf_policy.default_policy_file (the policy node's policy_file default, bringup's and
+    demo's): from the working directory or ADAPTIVE_REACH_ROOT when it is there, else the
+    package's share folder (found through ament_index_python), else the checkout."""
     import xcsf_policy
     from xcsf_policy import DEFAULT_POLICY
     elsewhere = tmp_path / "elsewhere"
@@ -102,8 +108,9 @@ def test_the_default_policy_is_found_from_another_working_directory(tmp_path, mo
     monkeypatch.chdir(elsewhere)
     monkeypatch.delenv("ADAPTIVE_REACH_ROOT", raising=False)
     prefix = tmp_path / "prefix"
-    (prefix / "share" / "ament_index" / "resource_index" / "packages").mkdir(parents=True)
-    (prefix / "share" / "ament_index" / "resource_index" / "packages" / "adaptive_reach").write_text("")
+    index = prefix / "share" / "ament_index" / "resource_index" / "packages"
+    index.mkdir(parents=True)
+    (index / "adaptive_reach").write_text("")
     shipped = prefix / "share" / "adaptive_reach" / DEFAULT_POLICY
     shipped.parent.mkdir(parents=True)
     shipped.write_bytes((ROOT / DEFAULT_POLICY).read_bytes())
@@ -119,13 +126,14 @@ def test_the_default_policy_is_found_from_another_working_directory(tmp_path, mo
     (elsewhere / DEFAULT_POLICY).write_bytes(shipped.read_bytes())
     assert xcsf_policy.default_policy_file() == str(elsewhere / DEFAULT_POLICY)
     monkeypatch.setenv("ADAPTIVE_REACH_ROOT", str(tmp_path / "nothing"))
-    monkeypatch.setattr(xcsf_policy, "__file__", str(tmp_path / "site" / "xcsf_policy" / "__init__.py"))
-    assert xcsf_policy.default_policy_file() == str(tmp_path / "nothing" / DEFAULT_POLICY)   # named
+    monkeypatch.setattr(xcsf_policy, "__file__", str(tmp_path / "site" / "xcsf_policy" / "x.py"))
+    # nowhere: the first place looked at, so the error names it
+    assert xcsf_policy.default_policy_file() == str(tmp_path / "nothing" / DEFAULT_POLICY)
 
 
 @needs_ros
-def test_the_policy_node_started_from_another_folder_loads_its_default_policy(tmp_path, monkeypatch,
-                                                                             ros_context):
+def test_the_policy_node_started_from_another_folder_loads_its_default_policy(
+        tmp_path, monkeypatch, ros_context):
     from xcsf_policy import DEFAULT_POLICY
     from xcsf_policy.node import XCSFPolicyNode
     monkeypatch.chdir(tmp_path)

@@ -41,9 +41,10 @@ def test_planner_settings_set_at_runtime_take_effect_from_the_next_episode(plann
     assert _set(client, nops__replan_every=3, nops__line_search=[1.0, 0.5], deadline=0.01) == {
         "nops.replan_every": (True, ""), "nops.line_search": (True, ""), "deadline": (True, "")}
     assert node.get_parameter("nops.replan_every").value == 3
-    assert node.planner.settings.replan_every == 1          # the running episode keeps its settings
+    assert node.planner.settings.replan_every == 1      # the running episode keeps its settings
     node.start((0.2, 0.5))
-    assert node.planner.settings.replan_every == 3 and node.planner.settings.line_search == (1.0, 0.5)
+    assert node.planner.settings.replan_every == 3
+    assert node.planner.settings.line_search == (1.0, 0.5)
     # a second change on top of the first (both stay)
     assert _set(client, nops__t_max=1.5)["nops.t_max"] == (True, "")
     node.start((0.2, 0.5))
@@ -86,7 +87,8 @@ def test_every_writable_planner_parameter_is_handled_by_the_on_set_callback(plan
         if isinstance(value, bool):
             new = not value
         elif isinstance(value, str):
-            new = {"backend": "numpy", "derivatives": "fd", "duration_objective": "effort"}.get(f.name)
+            new = {"backend": "numpy", "derivatives": "fd",
+                   "duration_objective": "effort"}.get(f.name)
         elif isinstance(value, tuple):
             new = [1.0, 0.3]
         elif isinstance(value, int):
@@ -99,7 +101,8 @@ def test_every_writable_planner_parameter_is_handled_by_the_on_set_callback(plan
         if choices is not None and new not in choices:
             new = [c for c in choices if c != value][0]
         high = f.metadata.get("high")
-        if high is not None and isinstance(new, (int, float)) and not isinstance(new, bool) and new > high:
+        number = isinstance(new, (int, float)) and not isinstance(new, bool)
+        if high is not None and number and new > high:
             new = type(value)(high)
         ((ok, reason),) = _set(client, **{f"nops__{f.name}": new}).values()
         assert ok, (f.name, new, reason)
@@ -122,11 +125,11 @@ def _node_with_params_file(cls, path: Path):
     ("nops_planner", "nops_planner.node", "NOPSPlannerNode"),
     ("arm_sim", "arm_sim.node", "ArmSimNode"),
     ("xcsf_policy", "xcsf_policy.node", "XCSFPolicyNode")])
-def test_config_parameter_files_load_and_hold_the_defaults(name, module, cls, ros_context, tmp_path,
-                                                          monkeypatch):
-    """config/<node>.yaml: loaded by --params-file for the node it names; every value it sets is the
-    node's declared default (the file shows them, it does not change them); a changed value in it
-    reaches the node."""
+def test_config_parameter_files_load_and_hold_the_defaults(name, module, cls, ros_context,
+                                                          tmp_path, monkeypatch):
+    """config/<node>.yaml: loaded by --params-file for the node it names; every value it sets is
+    the node's declared default (the file shows them, it does not change them); a changed value
+    in it reaches the node."""
     import importlib
     import yaml
     monkeypatch.chdir(tmp_path)                             # no bags or versions in the repository
@@ -147,7 +150,8 @@ def test_config_parameter_files_load_and_hold_the_defaults(name, module, cls, ro
     # the file is what sets them: a changed copy changes the node
     key = next(k for k, v in values.items() if isinstance(v, bool))
     changed = tmp_path / f"{name}.yaml"
-    changed.write_text(yaml.safe_dump({name: {"ros__parameters": {**values, key: not values[key]}}}))
+    flipped = {**values, key: not values[key]}
+    changed.write_text(yaml.safe_dump({name: {"ros__parameters": flipped}}))
     node, ctx = _node_with_params_file(node_cls, changed)
     try:
         assert node.get_parameter(key).value is (not values[key])

@@ -23,7 +23,7 @@ def default_policy_file() -> str:
     try:
         from ament_index_python.packages import get_package_share_directory
         candidates.append(Path(get_package_share_directory(PACKAGE)) / DEFAULT_POLICY)
-    except (ImportError, LookupError, ValueError):   # no ROS 2 here, or the package is not installed
+    except (ImportError, LookupError, ValueError):   # no ROS 2 here, or the package is absent
         pass
     candidates.append(Path(sys.prefix) / "share" / PACKAGE / DEFAULT_POLICY)
     candidates.append(Path(__file__).resolve().parent.parent / DEFAULT_POLICY)
