@@ -27,6 +27,8 @@ COMMANDS = {
     "bag": ("cmd_bag", "inspect or repair episode bags: bag info|repair BAG"),
     "identify": ("cmd_identify", "a changed arm's payload, damping and muscle force scales from bags: "
                                  "identify BAGS... --json FILE"),
+    "adapt": ("cmd_adapt", "the policy adapted to a changed arm, model-based against model-free: "
+                           "adapt --change payload=1"),
     "view": ("cmd_view", "Foxglove WebSocket view of the live system, or of bags: view [BAG ...] [--port P]"),
 }
 
