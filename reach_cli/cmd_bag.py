@@ -1,16 +1,18 @@
-"""adaptive-reach bag info|repair BAG: list a bag's topics and episodes (a folder of bags: a summary
-first), or make a cut bag whole."""
+"""adaptive-reach bag info|repair BAG: list a bag's topics and episodes (a folder of bags: a
+summary first), or make a cut bag whole."""
 
 from __future__ import annotations
 
 
 def add_arguments(p) -> None:
-    p.add_argument("action", choices=["info", "repair"], help="info: list topics and episodes; "
-                   "repair: rewrite a cut recording as a complete bag (the original kept as .orig)")
+    p.add_argument("action", choices=["info", "repair"],
+                   help="info: list topics and episodes; repair: rewrite a cut recording as a "
+                        "complete bag (the original kept as .orig)")
     p.add_argument("bag", help="a bag folder, a .mcap file, or a folder of bags")
     p.add_argument("--out", help="repair: write the repaired bag here instead of in place")
     p.add_argument("--verbose", "-v", action="store_true",
-                   help="info on a folder of bags: list every file, topic and episode, not the summary")
+                   help="info on a folder of bags: list every file, topic and episode, not the "
+                        "summary")
     p.add_argument("--limit", type=int, default=10,
                    help="info on a folder of bags: files listed after the summary")
 
@@ -38,5 +40,7 @@ def _check_exists(path: str) -> None:
     if not path or Path(path).exists():
         return
     shipped = sorted(p.name for p in (data_root() / "bags").glob("*") if p.is_dir())
-    where = (f"; shipped bag folders in {data_root() / 'bags'}: {', '.join(shipped)}" if shipped else "")
+    where = ""
+    if shipped:
+        where = f"; shipped bag folders in {data_root() / 'bags'}: {', '.join(shipped)}"
     raise FileNotFoundError(f"no bag at {path[:200]}{where}")
