@@ -328,3 +328,31 @@ def plot_adaptation(rows: list, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def report_section(rows: list) -> str:
+    """A report section (markdown) from `adaptive-reach adapt --json` results, one row per perturbation:
+    L's success and J before the change, after it and after adaptation, NOPS on the changed arm, and
+    the real episodes and wall time of the model-based adaptation and of the model-free baseline."""
+    def cell(d):
+        return f"{100 * d['success']:.0f} %, {d['J_mean']:+.5f}" if d else "-"
+
+    lines = ["## Adaptation to a changed arm", "",
+             "The arm changes (a payload, a weakened muscle, more damping); the policy is adapted by "
+             "identifying the arm from real episodes and searching on the identified model, each version "
+             "accepted only after real episodes confirm it (docs/adaptation.md).", "",
+             "| change | L before | after the change | adapted (model-based) | NOPS on the changed arm | "
+             "J / NOPS's | real episodes, model-based | model-free: real episodes, L | wall s (MB / MF) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        mb, mf = r.get("model_based", {}), r.get("model_free", {})
+        ratio = r.get("adapted_over_nops")
+        mf_text = "-"
+        if mf:
+            mf_text = (f"{mf['real_episodes']:,} ({'matched' if mf.get('matched_model_based') else 'not matched'}), "
+                       f"{cell(r.get('after_model_free'))}")
+        lines.append(f"| {r['change_text']} | {cell(r.get('before'))} | {cell(r.get('after_change'))} | "
+                     f"{cell(r.get('after_adaptation'))} | {cell(r.get('nops_changed'))} | "
+                     f"{'-' if ratio is None else f'{ratio:.3f}'} | {mb.get('real_episodes', '-')} | {mf_text} | "
+                     f"{mb.get('wall_s', float('nan')):.0f} / {mf.get('wall_s', float('nan')):.0f} |")
+    return "\n".join(lines) + "\n"
