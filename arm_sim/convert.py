@@ -48,10 +48,11 @@ def _flat(value):
 
 
 def declare_dataclass_parameters(node, cls, prefix: str = "", read_only: bool = False,
-                                 skip: tuple = ()) -> None:
+                                 skip: tuple = (), defaults=None) -> None:
     """Declare one ROS parameter per field of a frozen dataclass with its description and bounds.
 
-    Nested tuples (matrices) become flat double arrays in row-major order.
+    Nested tuples (matrices) become flat double arrays in row-major order. defaults: an instance
+    of cls whose values are the parameters' defaults (None: the fields' own).
     """
     for f in dataclasses.fields(cls):
         if f.name in skip:
@@ -60,7 +61,7 @@ def declare_dataclass_parameters(node, cls, prefix: str = "", read_only: bool = 
         desc = ParameterDescriptor(description=str(meta.get("description", "")) +
                                    (f" [{meta['unit']}]" if meta.get("unit") else ""),
                                    read_only=read_only)
-        default = _flat(f.default)
+        default = _flat(f.default if defaults is None else getattr(defaults, f.name))
         low, high = meta.get("low"), meta.get("high")
         if isinstance(default, bool):
             pass

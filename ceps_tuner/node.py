@@ -35,7 +35,13 @@ from xcsf_policy.policy import PolicyFileError, XCSFPolicy
 
 from .cem import CEMSettings
 from .online import OnlineAdapter
-from .tuning import METHODS
+from .tuning import METHODS, TUNE_PROFILES
+
+#: The online settings: tune's default profile (measured best, docs/tuning.md) with fewer
+#: iterations, so that a goal gets its version within a minute; the paper's stay one parameter set away
+#: (weighting binary, goal_weight 0, cem.* CEMSettings()).
+ONLINE = TUNE_PROFILES["default"]
+ONLINE_ITERATIONS = 20
 
 
 class CEPSTunerNode(Node):
@@ -52,7 +58,7 @@ class CEPSTunerNode(Node):
         d("policy_file", default_policy_path(), ParameterDescriptor(description="the policy the policy node runs"))
         d("online", True, ParameterDescriptor(description="adapt to every target seen on /goal"))
         d("method", "lceps", ParameterDescriptor(description="online method: lceps or gceps"))
-        d("iterations", 15, ParameterDescriptor(description="online: CEPS iterations per target"))
+        d("iterations", ONLINE_ITERATIONS, ParameterDescriptor(description="online: CEPS iterations per target"))
         d("time_limit", 0.0, ParameterDescriptor(description="online: seconds of tuning per target (0 = none)"))
         d("save_dir", "policies/versions", ParameterDescriptor(description="every accepted version goes here"))
         d("seed", 0, ParameterDescriptor(description="seed of the tuner's generator"))
@@ -62,13 +68,14 @@ class CEPSTunerNode(Node):
         d("resume_min_version", 0, ParameterDescriptor(
             description="resume: the lowest saved version to consider (bringup: past those of earlier runs)"))
         d("check_episode", True, ParameterDescriptor(description="check candidates by a real episode"))
-        d("weighting", "protected", ParameterDescriptor(
+        d("weighting", ONLINE.weighting, ParameterDescriptor(
             description="LCEPS weights: binary (the paper), share (classifiers the L movements use move less), "
                         "exclusive (they do not move) or protected (every matched classifier moves, only in "
                         "directions the L movements do not see: the default, it keeps the rest of the workspace)"))
-        d("goal_weight", 0.0, ParameterDescriptor(
-            description="search cost J + goal_weight x closest approach to the goal set (m); 0 = the paper's"))
-        convert.declare_dataclass_parameters(self, CEMSettings, prefix="cem.")
+        d("goal_weight", ONLINE.goal_weight, ParameterDescriptor(
+            description="search cost J + goal_weight x closest approach to the goal set (m); 0 = the paper's "
+                        "(with it a goal the policy misses is 'solved' by not moving: J 0)"))
+        convert.declare_dataclass_parameters(self, CEMSettings, prefix="cem.", defaults=ONLINE.cem)
         cem = convert.dataclass_from_parameters(self, CEMSettings, prefix="cem.")
         path = self.get_parameter("policy_file").value
         try:

@@ -13,6 +13,7 @@ POLICY = ROOT / "policies" / "pi0.npz"
 
 def test_adapt_on_B_improves_and_the_policy_node_reports_the_new_version(ros_context, tmp_path):
     from rclpy.parameter import Parameter
+    from ceps_tuner.cem import CEMSettings
     from ceps_tuner.node import CEPSTunerNode
     from reach_cli.ros_client import RosClient
     from xcsf_policy.node import XCSFPolicyNode
@@ -22,10 +23,14 @@ def test_adapt_on_B_improves_and_the_policy_node_reports_the_new_version(ros_con
     pol = XCSFPolicyNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY))])
     tuner = CEPSTunerNode(parameter_overrides=[Parameter("policy_file", value=str(POLICY)),
                                                Parameter("online", value=False),
-                                               # the node's default weighting (protected) at bringup's
-                                               # sigma2_0 (the paper's 0.1 with the paper's mask makes the
-                                               # policy worse in 8 iterations: see README)
+                                               # pi0 on B in 8 iterations: protected LCEPS, sigma2_0 0.01,
+                                               # the paper's cost and elites (the node's defaults are tuned
+                                               # for the default policy, whose search starts at a target
+                                               # it misses, not for pi0's 8-iteration budget)
                                                Parameter("cem.sigma2_init", value=0.01),
+                                               Parameter("goal_weight", value=0.0),
+                                               Parameter("cem.elite_fraction", value=CEMSettings().elite_fraction),
+                                               Parameter("cem.sigma2_noise", value=CEMSettings().sigma2_noise),
                                                Parameter("save_dir", value=str(tmp_path / "versions"))])
     spin = Spinner(sim, pol, tuner)
     client = RosClient("test_tuner_client")
@@ -57,6 +62,26 @@ def test_adapt_on_B_improves_and_the_policy_node_reports_the_new_version(ros_con
         sim.shutdown()
         for n in (sim, pol, tuner):
             n.destroy_node()
+
+
+def test_the_node_defaults_are_tune_s_default_profile_with_fewer_iterations(ros_context, tmp_path):
+    """The online tuner's parameters default to the measured best (TUNE_PROFILES["default"]): not the
+    paper's cost, with which a goal the policy misses is 'solved' by not moving (J 0)."""
+    from rclpy.parameter import Parameter
+    from ceps_tuner.node import CEPSTunerNode, ONLINE_ITERATIONS
+    from ceps_tuner.tuning import TUNE_PROFILES
+    prof = TUNE_PROFILES["default"]
+    tuner = CEPSTunerNode(parameter_overrides=[Parameter("online", value=False),
+                                               Parameter("save_dir", value=str(tmp_path / "v"))])
+    try:
+        value = lambda name: tuner.get_parameter(name).value  # noqa: E731
+        assert value("weighting") == prof.weighting and value("goal_weight") == prof.goal_weight > 0
+        assert value("iterations") == ONLINE_ITERATIONS < prof.iterations
+        for name in ("n_samples", "elite_fraction", "sigma2_init", "sigma2_noise"):
+            assert value(f"cem.{name}") == getattr(prof.cem, name), name
+        assert tuner.adapter.cem == prof.cem
+    finally:
+        tuner.destroy_node()
 
 
 def test_corrupt_policy_file_refused_at_start(ros_context, tmp_path):
