@@ -97,13 +97,14 @@ class PlantChange:
     def describe(self) -> str:
         """A short human-readable text, e.g. 'payload 0.5 kg, elbow_flexor force x0.5'."""
         parts = []
-        if self.payload_kg:
-            parts.append(f"payload {self.payload_kg:g} kg")
+        # (an estimate a rounding error away from nominal says nothing: 1e-9 is far below any change)
+        if self.payload_kg > 1e-9:
+            parts.append(f"payload {self.payload_kg:.4g} kg")
         for name, s in zip(MUSCLE_NAMES, self.force_scale):
-            if s != 1.0:
-                parts.append(f"{name} force x{s:g}")
-        if self.damping_scale != 1.0:
-            parts.append(f"damping x{self.damping_scale:g}")
+            if abs(s - 1.0) > 1e-9:
+                parts.append(f"{name} force x{s:.4g}")
+        if abs(self.damping_scale - 1.0) > 1e-9:
+            parts.append(f"damping x{self.damping_scale:.4g}")
         return ", ".join(parts) or "no change"
 
     # ---- the changed plant ----
