@@ -52,12 +52,14 @@ class TuneProfile:
 
 #: "default": what measures best (docs/tuning.md): protected LCEPS (every matched classifier moves,
 #: only in directions the L movements do not see), the goal-distance term in the search cost
-#: (a target nobody reaches yet still has a gradient), elites 0.2 and 50 iterations; from pi_dagger
-#: it reaches B with L unchanged, where the paper's settings turn B's J to 0 (the policy learns to
-#: stop moving) and make L 134 % worse.  "paper": Marin & Sigaud's (binary mask, rho 0.8, J alone).
+#: (a target nobody reaches yet still has a gradient), elites 0.2, 50 iterations and sigma2_0
+#: 0.001: from the default policy it reaches the workspace-edge targets the policy misses within
+#: 5 iterations with L unchanged (0.01 and 0.1 start further from the policy and end worse). The
+#: paper's settings turn a missed target's J to 0 (the policy learns to stop moving) and, from
+#: pi_dagger, make L 134 % worse.  "paper": Marin & Sigaud's (binary mask, rho 0.8, J alone).
 TUNE_PROFILES = {
     "default": TuneProfile(weighting="protected", goal_weight=0.2, iterations=50,
-                           cem=CEMSettings(n_samples=100, elite_fraction=0.2, sigma2_init=0.1,
+                           cem=CEMSettings(n_samples=100, elite_fraction=0.2, sigma2_init=0.001,
                                            sigma2_noise=1e-4)),
     "paper": TuneProfile(weighting="binary", goal_weight=0.0, iterations=20, cem=CEMSettings()),
 }

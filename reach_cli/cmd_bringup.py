@@ -23,10 +23,9 @@ import time
 from pathlib import Path
 
 
-#: The live tuner's settings: protected LCEPS (the node's default weighting) with sigma2_0 = 0.01. The
-#: paper's mask needs 0.001 (0.1 makes the policy worse within a few iterations, see the README); the
-#: protected directions can be explored wider without touching the L movements.
-TUNER_DEFAULTS = {"cem.sigma2_init": 0.01}
+#: The live tuner's settings over the node's own defaults (which are tune's default profile with
+#: fewer iterations, ceps_tuner.node.ONLINE): none.
+TUNER_DEFAULTS: dict = {}
 
 
 def add_arguments(p) -> None:

@@ -64,9 +64,9 @@ def test_tune_writes_a_policy_and_iteration_costs(tmp_path):
     assert XCSFPolicy.load(out).version == XCSFPolicy.load(policy).version + 1
 
 
-@pytest.mark.parametrize("profile, weighting, goal_weight, elite", [
-    (None, "protected", 0.2, 0.2), ("paper", "binary", 0.0, 0.8)])
-def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, goal_weight, elite):
+@pytest.mark.parametrize("profile, weighting, goal_weight, elite, sigma2", [
+    (None, "protected", 0.2, 0.2, 0.001), ("paper", "binary", 0.0, 0.8, 0.1)])
+def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, goal_weight, elite, sigma2):
     """tune's defaults are the measured profile's; --profile paper gives Marin & Sigaud's; an option
     given explicitly wins over either."""
     js = tmp_path / "t.json"
@@ -77,6 +77,7 @@ def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, 
     assert (d["profile"], d["weighting"], d["goal_weight"]) == (profile or "default", weighting, goal_weight)
     assert d["targets"] == "A"
     assert d["cem"]["elite_fraction"] == elite and d["cem"]["n_samples"] == 6
+    assert d["cem"]["sigma2_init"] == sigma2
     assert main(argv + ["--weighting", "share", "--elite-fraction", "0.5"]) == 0
     d = json.loads(js.read_text())
     assert d["weighting"] == "share" and d["cem"]["elite_fraction"] == 0.5
