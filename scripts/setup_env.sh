@@ -45,8 +45,11 @@ if [[ "${FORCE:-0}" == 1 || ! -f "$VENV/.adaptive_reach_stamp" || "$(cat "$VENV/
 fi
 
 # ---- 2. the colcon build (interfaces + Python packages + executables) ------------------------------
-src_hash="$(hash_of package.xml CMakeLists.txt msg/* srv/* action/* scripts/arm_sim scripts/nops_planner \
-  scripts/xcsf_policy scripts/ceps_tuner scripts/compose launch/* config/* policies/*.npz)"
+# (with the names of the Python modules: the symlinked install links each one, so a new module needs
+# a build)
+src_hash="$( { hash_of package.xml CMakeLists.txt msg/* srv/* action/* scripts/arm_sim scripts/nops_planner \
+  scripts/xcsf_policy scripts/ceps_tuner scripts/compose launch/* config/* policies/*.npz
+  ls "$ROOT"/{arm_sim,ceps_tuner,nops_planner,xcsf_policy,reach_cli}/*.py; } | sha256sum | cut -c1-16)"
 if [[ "${FORCE:-0}" == 1 || ! -f "$ROOT/install/.adaptive_reach_stamp" || "$(cat "$ROOT/install/.adaptive_reach_stamp")" != "$src_hash" ]]; then
   say "building the ROS package with colcon (interfaces, nodes) into install/"
   # shellcheck disable=SC1091
