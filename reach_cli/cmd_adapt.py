@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
     p.add_argument("--budget", type=int, default=50, help="real episodes the model-based adaptation may use")
     p.add_argument("--no-nops", action="store_true", help="skip NOPS on the changed arm")
     p.add_argument("--samples", type=int, default=50, help="candidates per search iteration")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the model-based and the model-free adaptation")
     p.add_argument("--out", help="write the adapted policy here (version + 1)")
     p.add_argument("--json", help="write every figure here")
     p.add_argument("--plot", help="write a before/after plot here (PNG)")

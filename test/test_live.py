@@ -136,7 +136,8 @@ def test_bringup_adapts_online_to_a_goal_on_B_and_its_J_improves(tmp_path):
         # One publication must reach both: `goal --topic` waits until every /goal subscriber has matched.
         sent = subprocess.run([sys.executable, "-m", "reach_cli.main", "goal", "-0.3", "0.5", "--topic",
                                "--timeout", "30"], env=env, capture_output=True, text=True, timeout=90, cwd=ROOT)
-        assert sent.returncode == 0, sent.stderr + sent.stdout
+        # pi_dagger does not reach B before adaptation: the episode ends at its time limit (exit 3)
+        assert sent.returncode in (0, 3), sent.stderr + sent.stdout
         assert "warning" not in sent.stderr, sent.stderr
         assert wait_for_log(tuner, "queued for adaptation", 15), (sent.stdout, tuner.log()[-2000:])
         time.sleep(1.0)
