@@ -40,6 +40,7 @@ def test_the_adapter_is_exactly_a_new_theta_of_the_same_population(policy):
         ad.unpack(np.zeros(5))
 
 
+@pytest.mark.slow
 def test_the_model_based_start_undoes_a_weak_muscle_and_extra_damping(policy):
     p = ArmParams()
     for change in (PlantChange(force_scale=(0.5, 1, 1, 1, 1, 1)), PlantChange(damping_scale=2.0)):
@@ -53,6 +54,7 @@ def test_the_model_based_start_undoes_a_weak_muscle_and_extra_damping(policy):
         assert started < nominal + 0.1 * abs(nominal)   # within 10 % of the unchanged arm's cost
 
 
+@pytest.mark.slow
 def test_search_improves_its_cost_and_counts_episodes(policy):
     true = PlantChange(payload_kg=0.5).apply(ArmParams())
     arm = ad.RealArm(policy, true)
@@ -63,6 +65,7 @@ def test_search_improves_its_cost_and_counts_episodes(policy):
     assert arm.episodes == 5 * (1 + 3 * (8 + 1)) and records[-1].episodes == arm.episodes
 
 
+@pytest.mark.slow
 def test_model_based_adaptation_identifies_confirms_and_stays_in_budget(policy):
     change = PlantChange(force_scale=(0.5, 1, 1, 1, 1, 1))
     true = change.apply(ArmParams())
@@ -89,6 +92,7 @@ def test_a_budget_too_small_accepts_nothing(policy):
     np.testing.assert_array_equal(res.theta, policy.get_param_vector())
 
 
+@pytest.mark.slow
 def test_a_candidate_the_real_arm_rejects_is_not_accepted(policy):
     """Only real episodes accept a version: with a check no candidate can pass, each candidate costs its
     check episodes, its episodes join the identification data, and nothing is accepted."""

@@ -594,6 +594,7 @@ def test_protected_space_moves_the_target_and_hardly_the_reference_episodes():
     assert n1 == space.block[1]
 
 
+@pytest.mark.slow
 def test_protected_lceps_improves_B_and_keeps_L():
     from pathlib import Path
     from arm_sim import ArmParams, make_target_sets
@@ -727,6 +728,7 @@ def test_policy_evaluator_admissible_checks_the_reference_episodes():
     assert off.admissible(broken) and off.matched(theta0, B).admissible is None
 
 
+@pytest.mark.slow
 def test_tune_returns_the_best_sample_only_when_cheaper_and_admissible(monkeypatch):
     from pathlib import Path
     from arm_sim import ArmParams, make_target_sets

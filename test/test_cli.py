@@ -52,6 +52,7 @@ def test_unreachable_target_is_a_clear_error(capsys):
     assert "reachable" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_tune_writes_a_policy_and_iteration_costs(tmp_path):
     out, js = tmp_path / "t.npz", tmp_path / "t.json"
     policy = ROOT / "policies" / "pi0.npz"
@@ -98,6 +99,7 @@ def test_train_workspace_dagger_writes_its_rounds_and_labels(tmp_path, capsys):
     assert "kept round" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_tune_threads_do_not_change_the_result(tmp_path, capsys):
     policy = ROOT / "policies" / "pi_dagger.npz"
     runs = []
@@ -123,6 +125,7 @@ def test_bag_info_lists_the_episode(argv, capsys):
     assert "episode 1" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     out = tmp_path / "run"
     assert main(["reproduce", "--profile", "smoke", "--out", str(out)]) == 0
@@ -170,6 +173,7 @@ def test_an_iteration_without_costs_reads_as_skipped():
     assert cost_text(-0.001, float("nan")) == "best -0.00100"
 
 
+@pytest.mark.slow
 def test_reproduce_trainings_in_worker_processes_equal_in_process_training(tmp_path):
     """reproduce --jobs N: a training run in a worker process (its policy handed back as a file) is the
     policy in-process training gives, relative inputs and a set population included."""

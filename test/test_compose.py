@@ -73,6 +73,7 @@ def test_bringup_composes_the_lockstep_loop_and_separates_the_realtime_one(monke
         p.parse_args(["--compose", "--separate"])
 
 
+@pytest.mark.slow
 def test_bringup_compose_reaches_as_in_process_with_each_node_s_parameters(tmp_path):
     """bringup (its default): the simulator and the policy node in one process, the planner in its own.
     A Reach goal to an L target is reached with the in-process J; the bag lands in the simulator's

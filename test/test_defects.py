@@ -373,6 +373,7 @@ def _free_domain() -> str:
 
 
 @needs_ros
+@pytest.mark.slow
 def test_monitor_stops_on_sigterm_without_a_traceback():
     import signal
     import time
@@ -390,6 +391,7 @@ def test_monitor_stops_on_sigterm_without_a_traceback():
 
 
 @needs_ros
+@pytest.mark.slow
 def test_goal_without_a_running_system_is_one_clear_line():
     proc = _cli("goal", "0.0", "0.44", "--timeout", "3", env={"ROS_DOMAIN_ID": _free_domain()})
     try:
@@ -403,6 +405,7 @@ def test_goal_without_a_running_system_is_one_clear_line():
 
 @needs_ros
 @pytest.mark.parametrize("how", ["timeout", "sigint"])
+@pytest.mark.slow
 def test_goal_cancels_its_episode_on_its_timeout_and_on_ctrl_c(ros_context, tmp_path, how):
     """`goal` gave up with a traceback and left the episode running to the time limit."""
     import os
@@ -445,6 +448,7 @@ def test_goal_cancels_its_episode_on_its_timeout_and_on_ctrl_c(ros_context, tmp_
 
 
 @needs_ros
+@pytest.mark.slow
 def test_a_second_bringup_on_the_same_domain_is_refused(ros_context, tmp_path):
     import os
     from helpers import Spinner, make_sim

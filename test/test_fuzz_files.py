@@ -4,11 +4,14 @@ repaired bag holds at least the messages the damaged one gave."""
 
 import sys
 
+import pytest
+
 from helpers import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
+@pytest.mark.slow
 def test_mutated_bags_and_policy_files_are_refused_or_recovered():
     import fuzz_files
     c = fuzz_files.run(n_bags=40, n_policies=40, seed=19)

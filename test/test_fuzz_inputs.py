@@ -12,6 +12,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 pytestmark = [needs_ros, pytest.mark.ros]
 
 
+@pytest.mark.slow
 def test_fuzzed_inputs_are_applied_or_refused_with_a_reason():
     import fuzz_inputs                         # its run() initialises and shuts down its own context
     tally = fuzz_inputs.run(examples=25, seed=19)

@@ -13,7 +13,7 @@ import pytest
 from arm_sim import bags
 from helpers import ROOT, needs_ros
 
-pytestmark = [needs_ros, pytest.mark.ros]
+pytestmark = [needs_ros, pytest.mark.ros, pytest.mark.slow]   # the live system
 
 
 def test_play_replays_a_bag_message_for_message(ros_context, tmp_path):

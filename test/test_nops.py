@@ -293,6 +293,7 @@ def slsqp_effort(target, N):
 
 
 @pytest.mark.parametrize("name,N", [("A", 20), ("L0", 25), ("L9", 25)])
+@pytest.mark.slow
 def test_inner_problem_matches_slsqp_single_shooting(name, N):
     target = SETS["A"] if name == "A" else SETS["L"][int(name[1:])]
     plan = solve_fixed_duration(P, X0, target, [N], TIGHT)[0]
@@ -469,6 +470,7 @@ def test_settings_round_trip_and_validation():
     assert ILQRSettings.from_dict(s.ilqr_settings().to_dict()) == s.ilqr_settings()
 
 
+@pytest.mark.slow
 def test_hill_law_inner_problem_reaches():
     ph = ArmParams(muscle_law="hill")
     x0 = pack_state(ph, start_state(ph))[0]

@@ -172,6 +172,7 @@ def _same_plan(a, b, atol=1e-7):
     assert a.penalty == pytest.approx(b.penalty, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_compiled_inner_solve_equals_the_reference_on_random_problems():
     rng = np.random.default_rng(15)
     pool = np.concatenate([SETS["L"], SETS["T"]])
@@ -231,6 +232,7 @@ def test_compiled_duration_search_equals_the_reference():
     assert fast.objective == pytest.approx(ref.objective, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_compiled_closed_loop_equals_the_reference_on_A():
     ref = NOPSPlanner(P, NUMPY).run(SETS["A"])
     fast = NOPSPlanner(P, COMPILED).run(SETS["A"])

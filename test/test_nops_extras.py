@@ -4,6 +4,7 @@ deadline fallback."""
 import time
 
 import numpy as np
+import pytest
 
 from arm_sim import ArmParams, bags, start_state
 from arm_sim.plant import control_step
@@ -15,6 +16,7 @@ P = ArmParams()
 TARGETS = np.array([[0.22, 0.50], [0.27, 0.46]])   # short movements: quick to plan
 
 
+@pytest.mark.slow
 def test_demos_are_deterministic_resumable_and_independent_of_the_executor(tmp_path):
     one = generate_demos(P, TARGETS, tmp_path / "serial", jobs=1, show=False)
     assert one["planned"] == [1, 2] and not one["skipped"]

@@ -64,6 +64,7 @@ def test_goal_topic_episode_is_reached_as_in_process(system):
     assert (relayed[0].point.x, relayed[0].point.y) == (target[0], target[1])
 
 
+@pytest.mark.slow
 def test_reach_action_and_parameter_update_change_commands_and_version(system):
     from adaptive_reach.msg import PolicyParameters
     from arm_sim import convert

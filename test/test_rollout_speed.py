@@ -90,6 +90,7 @@ def test_evaluator_costs_equal_separate_rollouts(shipped, thetas):
     assert parts[0] == (0, 1) and parts[-1][1] == thetas.shape[0]
 
 
+@pytest.mark.slow
 def test_threaded_rollouts_are_bit_identical_and_run_on_threads(shipped, thetas, monkeypatch):
     T = make_target_sets(P)["T"]
     many = np.vstack([thetas] * 6)[:23]                  # 23 x 94 = 2,162 episodes: 2 threads of >= 1,000

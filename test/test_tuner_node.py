@@ -11,6 +11,7 @@ pytestmark = [needs_ros, pytest.mark.ros]
 POLICY = ROOT / "policies" / "pi0.npz"
 
 
+@pytest.mark.slow
 def test_adapt_on_B_improves_and_the_policy_node_reports_the_new_version(ros_context, tmp_path):
     from rclpy.parameter import Parameter
     from ceps_tuner.cem import CEMSettings
