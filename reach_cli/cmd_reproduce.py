@@ -48,19 +48,20 @@ PROFILES = {
               "exp3_gceps_iterations": 2, "samples": 100,
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.1,
-              "workspace_population": 2000, "workspace_iterations": 400_000, "workspace_error_gain": 6.0},
+              "workspace_population": 2000, "workspace_iterations": 400_000, "workspace_error_gain": 6.0,
+              "default_ceps_iterations": 50},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
               "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.1,
               "exp3_stride": 8,
               "workspace_population": 400, "workspace_iterations": 40_000, "workspace_error_gain": 6.0,
-              "workspace_rounds": 1, "workspace_ceps_iterations": 2},
+              "workspace_rounds": 1, "workspace_ceps_iterations": 2, "default_ceps_iterations": 2},
     "paper": {"iterations": 1_000_000, "exp2_iterations": 1000, "exp3_gceps_iterations": 100,
               "samples": 100, "grid": 31, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.1,
               "workspace_population": 2000, "workspace_iterations": 1_000_000, "workspace_error_gain": 6.0,
-              "workspace_ceps_iterations": 1000},
+              "workspace_ceps_iterations": 1000, "default_ceps_iterations": 1000},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
 EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-protected", "lceps", "protected"),
@@ -267,11 +268,13 @@ def run(args) -> int:
 
     _stage(6, n, f"experiment 2: LCEPS vs GCEPS on A and B ({prof['exp2_iterations']} iterations each)")
     res["experiment2"], timing["tuning_exp2_s"] = _experiment2(p, pid, pi0, sets, nops, prof, args.seed, out,
-                                                               workspace=pws)
+                                                               workspace=pws, default=default)
 
     _stage(7, n, f"experiment 3: GCEPS vs LCEPS vs active LCEPS over T "
                  f"({prof['exp3_gceps_iterations']} GCEPS iterations and the same episodes for LCEPS)")
-    res["experiment3"], timing["tuning_exp3_s"] = _experiment3(p, pid, pi0, L, T, nops, prof, args.seed, out)
+    res["experiment3"], timing["tuning_exp3_s"] = _experiment3(p, pid, pi0, L, T, nops, prof, args.seed, out,
+                                                               default=default)
+    res["learning_curve"] = _learning_curve(root, out)
 
     timing["ratio_nops_to_policy"] = timing["nops_per_trajectory_s"] / timing["policy_per_trajectory_s"]
     timing["total_s"] = time.perf_counter() - t_start
@@ -430,14 +433,17 @@ def _experiment1(p, pi0, pid, L, T, nops, prof, out, workspace=None, default=Non
     return exp1, (time.perf_counter() - t0) / len(L)
 
 
-def _cem(prof, weighting: str = "binary"):
+def _cem(prof, weighting: str = "binary", start: str = "dagger"):
     from ceps_tuner.cem import CEMSettings
+    from ceps_tuner.tuning import TUNE_PROFILES
     s2 = prof["protected_sigma2_init"] if weighting == "protected" else prof["sigma2_init"]
+    if start == "default":     # the default policy: tune's default profile's sigma2_0 (docs/tuning.md)
+        s2 = TUNE_PROFILES["default"].cem.sigma2_init
     return CEMSettings(n_samples=prof["samples"], sigma2_init=s2,
                        elite_fraction=prof["elite_fraction"], sigma2_noise=prof["sigma2_noise"])
 
 
-def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None):
+def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None, default=None):
     from arm_sim import rollout
     from ceps_tuner.tuning import evaluate_theta, tune
     from nops_planner.nops import NOPSPlanner
@@ -458,7 +464,13 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None):
     if workspace is not None and prof.get("workspace_ceps_iterations", 0) > 0:
         runs.append(("lceps-protected-from-workspace", "lceps", "protected", "workspace",
                      prof["workspace_ceps_iterations"]))
+    if default is not None and prof.get("default_ceps_iterations", 0) > 0:
+        runs.append(("lceps-protected-from-default", "lceps", "protected", "default",
+                     prof["default_ceps_iterations"]))
     starts = {"dagger": (pid, theta0, before_L)}      # start -> (policy, theta, its J on L)
+    if any(run[3] == "default" for run in runs):
+        theta_d = default.get_param_vector().copy()
+        starts["default"] = (default, theta_d, evaluate_theta(default, theta_d, L))
     if any(run[3] == "workspace" for run in runs):
         theta_w = workspace.get_param_vector().copy()
         starts["workspace"] = (workspace, theta_w, evaluate_theta(workspace, theta_w, L))
@@ -472,7 +484,7 @@ def _experiment2(p, pid, pi0, sets, nops, prof, seed, out, workspace=None):
             before = befores[start]
             t0 = time.perf_counter()
             theta, sr = tune(pol0, method, target, np.random.default_rng(seed),
-                             iterations=iterations, cem=_cem(prof, weighting), weighting=weighting,
+                             iterations=iterations, cem=_cem(prof, weighting, start), weighting=weighting,
                              reference_targets=L, goal_weight=prof["goal_weight"],
                              progress=_iteration_printer(f"{label} on {tname}", iterations))
             t_tune += time.perf_counter() - t0
@@ -519,7 +531,7 @@ def _iteration_printer(label, total):
     return progress
 
 
-def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
+def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out, default=None):
     from ceps_tuner.tuning import evaluate_thetas, tune
     from reach_cli.plots import cost_vs_time
     n_samples = prof["samples"]
@@ -539,12 +551,14 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
             ("lceps-active", "dagger", "lceps-active", k_l, "binary"),
             ("lceps-active-protected", "dagger", "lceps-active", k_p, "protected"),
             ("gceps", "pi0", "gceps", k_g, "binary"), ("lceps-active", "pi0", "lceps-active", k_l, "binary")]
+    if default is not None:    # the shipped default policy, with tune's default sigma2_0 (see _cem)
+        runs.append(("gceps", "default", "gceps", k_g, "binary"))
     exp3: dict = {"targets": len(T), "episodes_per_run": episodes, "gceps_iterations": k_g, "lceps_iterations": k_l,
                   "protected_iterations": k_p, "runs": {}}
     curves: dict = {}
     t_tune = 0.0
     for label, start, method, iters, weighting in runs:
-        pol = pid if start == "dagger" else pi0
+        pol = {"dagger": pid, "pi0": pi0, "default": default}[start]
         every = max(1, iters // 10)
         snaps = [(0, 0.0, 0, pol.get_param_vector().copy())]
 
@@ -553,7 +567,8 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
                 snaps.append((record.iteration + 1, record.elapsed, record.total_episodes, mean.copy()))
 
         t0 = time.perf_counter()
-        _, sr = tune(pol, method, T, np.random.default_rng(seed), iterations=iters, cem=_cem(prof, weighting),
+        _, sr = tune(pol, method, T, np.random.default_rng(seed), iterations=iters,
+                     cem=_cem(prof, weighting, start),
                      weighting=weighting, reference_targets=L if weighting != "binary" else None,
                      reference_costs=ref_T if method == "lceps-active" else None,
                      goal_weight=prof["goal_weight"], on_iteration=keep,
@@ -582,6 +597,21 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out):
     cost_vs_time(curves, out / "cost_vs_time.png", "adaptation over the workspace: J against tuning time",
                  references=refs)
     return exp3, t_tune
+
+
+def _learning_curve(root: Path, out: Path) -> Optional[dict]:
+    """The learning curve measured by benchmarks/learning_curve.py (docs/results/learning_curve.json,
+    shipped; training it takes longer than this report), with its plot copied into the run's folder."""
+    import json
+    import shutil
+    src = root / "docs" / "results" / "learning_curve.json"
+    if not src.exists():
+        return None
+    doc = json.loads(src.read_text())
+    png = src.with_suffix(".png")
+    if png.exists():
+        shutil.copyfile(png, out / "learning_curve.png")
+    return doc
 
 
 def _fmt(d):
@@ -649,7 +679,8 @@ def _report(r: dict) -> str:
         lines += ["", "![workspace map](map_workspace.png) ![workspace minus pi0](map_workspace_minus_pi0.png)"]
     lines += ["", "## Experiment 2: adaptation to a new target (Table II)", "",
               "From the DAgger policy (LCEPS-PROTECTED-FROM-WORKSPACE: from the workspace policy, whose L is "
-              "its own). LCEPS is the paper's (binary mask: every classifier that matched the "
+              "its own; LCEPS-PROTECTED-FROM-DEFAULT: from the shipped default policy, with tune's default "
+              "sigma2_0, docs/tuning.md). LCEPS is the paper's (binary mask: every classifier that matched the "
               "target's episode); LCEPS-SHARE (ours) weights each classifier by its share of matches "
               "against the L episodes; LCEPS-EXCLUSIVE (ours) moves only the classifiers that matched the target's "
               "episode and none of the L episodes, so every L episode stays exactly as it was; LCEPS-PROTECTED "
@@ -668,6 +699,13 @@ def _report(r: dict) -> str:
                      f"{100 * v['gap_closed']:.0f} % | {v['L_J_before']:+.5f} -> {v['L_J_after']:+.5f} | "
                      f"{100 * v['L_J_change']:+.1f} % | {100 * v['L_success_before']:.0f} -> "
                      f"{100 * v['L_success_after']:.0f} % |")
+    per_episode = {}
+    for k, v in e2.items():
+        if k != "nops" and v.get("episodes"):
+            per_episode.setdefault(v.get("start", "dagger"), []).append(v["elapsed_s"] / v["episodes"])
+    if per_episode:
+        lines += ["", "Tuning cost per episode, by start policy: " + ", ".join(
+            f"{start} {1e3 * float(np.mean(c)):.2f} ms" for start, c in per_episode.items()) + "."]
     lines += ["", "Relative maps (tuned minus the DAgger policy; blue = better):", ""]
     lines += [f"![{m} {tg}](map_{m}_{tg}_minus_dagger.png)" for tg in ("A", "B")
               for m, _, _ in EXP2_METHODS if f"{m}_{tg}" in e2]
@@ -689,8 +727,24 @@ def _report(r: dict) -> str:
                      f"{100 * e1['nops_T']['success']:.0f} % | {e1['nops_L']['J_mean']:+.5f} | "
                      f"{100 * e1['nops_L']['success']:.0f} % | {t.get('nops_per_trajectory_T_s', 0) * 94:.0f} s "
                      "of planning (94 trajectories) |")
-    lines += ["", "![cost vs time](cost_vs_time.png)", "",
-              "## Timing", "", "| what | figure |", "|---|---|",
+    lines += ["", "![cost vs time](cost_vs_time.png)", ""]
+    lc = r.get("learning_curve")
+    if lc:
+        learners = [k for k in ("xcsf", "mlp") if all(k in st for st in lc["stages"])]
+        names = {"xcsf": "XCSF", "mlp": "MLP peer"}
+        lines += ["## Learning curve: planner labels against success and J / NOPS over T", "",
+                  f"Measured by `{lc['command']}` on {lc['date']} (not in this run: it trains one XCSF and "
+                  "one MLP per stage on the shipped label folders). T is never trained on; R: "
+                  f"{lc['R']}. Stages up to 'cloning' learn from the demonstrations alone; the later ones add "
+                  "planner labels of the states the policy visits (DAgger).", "",
+                  "| stage | labels | " + " | ".join(f"{names[k]}: T success, J / NOPS, R success" for k in learners)
+                  + " |", "|---|---|" + "---|" * len(learners)]
+        for st in lc["stages"]:
+            lines.append(f"| {st['stage']} | {st['samples']} | " + " | ".join(
+                f"{100 * st[k]['success_T']:.1f} %, {st[k]['J_over_nops_T']:.3f}, {100 * st[k]['success_R']:.1f} %"
+                for k in learners) + " |")
+        lines += ["", "![learning curve](learning_curve.png)", ""]
+    lines += ["## Timing", "", "| what | figure |", "|---|---|",
               f"| NOPS per closed-loop trajectory (L) | {t['nops_per_trajectory_s']:.2f} s |"]
     if "nops_per_trajectory_T_s" in t:
         lines.append(f"| NOPS per closed-loop trajectory (T) | {t['nops_per_trajectory_T_s']:.2f} s |")

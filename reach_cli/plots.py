@@ -117,3 +117,34 @@ def cost_vs_time(curves: dict, path, title: str, references: Optional[dict] = No
         ax.legend(fontsize=8)
     fig.suptitle(title)
     return _save(plt, fig, path)
+
+
+def learning_curve_plot(doc: dict, path) -> Path:
+    """Success and J / NOPS over T (and success over R) against the planner labels learned from,
+    for each learner in doc (benchmarks/learning_curve.py's JSON); cloning and DAgger stages marked."""
+    plt = _plt()
+    stages = doc["stages"]
+    n = np.array([s["samples"] for s in stages])
+    learners = [k for k in ("xcsf", "mlp") if all(k in s for s in stages)]
+    names = {"xcsf": "XCSF (train --profile workspace)", "mlp": "MLP 512-512-256 (peer)"}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, colour in zip(learners, ("C0", "C1")):
+        axes[0].plot(n, [100 * s[name]["success_T"] for s in stages], "o-", color=colour,
+                     label=f"{names[name]}, T")
+        axes[0].plot(n, [100 * s[name]["success_R"] for s in stages], "s--", color=colour, alpha=0.6,
+                     label=f"{names[name]}, R (uniform)")
+        axes[1].plot(n, [s[name]["J_over_nops_T"] for s in stages], "o-", color=colour, label=names[name])
+    last_cloning = max((i for i, s in enumerate(stages) if s["kind"] == "cloning"), default=None)
+    for ax in axes:
+        if last_cloning is not None and last_cloning + 1 < len(stages):
+            ax.axvspan(n[0] * 0.9, (n[last_cloning] + n[last_cloning + 1]) / 2, color="0.92", zorder=0)
+        ax.set_xlabel("planner labels learned from (grey: plain cloning, then DAgger)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success (%)")
+    axes[0].set_ylim(0, 102)
+    axes[1].set_ylabel("mean J / NOPS mean J over T (1 = the planner)")
+    axes[1].axhline(1.0, color="k", lw=0.8)
+    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)
+    fig.suptitle("Learning curve: T never trained on")
+    return _save(plt, fig, path)

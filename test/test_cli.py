@@ -144,12 +144,16 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     assert d["experiment1"]["default_L"]["success"] == 1.0 and d["experiment1"]["default_T"]["n"] == 94
     assert (out / "map_default.png").exists() and "shipped default" in (out / "report.md").read_text()
     assert {f"{m}_{t}" for m in ("lceps", "lceps-protected", "lceps-share", "lceps-exclusive", "gceps",
-                                 "lceps-protected-from-workspace") for t in "AB"} | {"nops"} == set(d["experiment2"])
+                                 "lceps-protected-from-workspace", "lceps-protected-from-default")
+            for t in "AB"} | {"nops"} == set(d["experiment2"])
+    assert d["experiment2"]["lceps-protected-from-default_B"]["start"] == "default"
+    assert d["experiment2"]["lceps-protected-from-default_B"]["iterations"] == d["settings"]["default_ceps_iterations"]
     assert d["experiment2"]["lceps-protected-from-workspace_B"]["start"] == "workspace"
     assert d["experiment2"]["lceps-protected-from-workspace_B"]["iterations"] == d["settings"]["workspace_ceps_iterations"]
     runs = d["experiment3"]["runs"]
     assert {"gceps_from_dagger", "lceps_from_dagger", "lceps-active_from_dagger",
-            "lceps-active-protected_from_dagger", "gceps_from_pi0", "lceps-active_from_pi0"} == set(runs)
+            "lceps-active-protected_from_dagger", "gceps_from_pi0", "lceps-active_from_pi0",
+            "gceps_from_default"} == set(runs)
     assert runs["lceps-active-protected_from_dagger"]["weighting"] == "protected"
     for r in runs.values():   # equal episode budgets, a curve from the start to the end
         assert r["curve"][0]["episodes"] == 0 and r["curve"][-1]["iteration"] == r["iterations"]
@@ -164,6 +168,10 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     report = (out / "report.md").read_text()
     assert "Experiment 1" in report and "Table II" in report and "Fig. 7" in report and "round by round" in report
     assert "The workspace policy" in report
+    assert "Tuning cost per episode" in report and "default" in report
+    if (ROOT / "docs" / "results" / "learning_curve.json").exists():     # shipped: its section and plot
+        assert "## Learning curve" in report and (out / "learning_curve.png").exists()
+        assert d["learning_curve"]["stages"][0]["kind"] == "cloning"
 
 
 def test_an_iteration_without_costs_reads_as_skipped():
