@@ -358,8 +358,8 @@ class EpisodeBagWriter:
         return self._since_flush
 
     def flush(self) -> None:
-        """Close the pending chunk and hand it to the OS (bio.flush), so a kill of the process loses
-        nothing written before; with fsync=True also os.fsync it (survives a power loss)."""
+        """Close the pending chunk and hand it to the OS, so a kill of the process loses nothing
+        written before; with fsync=True also os.fsync it (survives a power loss)."""
         if self._since_flush:
             self._writer.flush(fsync=self.fsync)
         self._since_flush = 0
