@@ -58,6 +58,9 @@ def add_arguments(p) -> None:
                    help="DAgger over the whole workspace: each round labels the states the policy visits on "
                         "fresh uniform targets and retrains the profile's recipe from scratch on everything; "
                         "the round best on the validation set V is kept (default: 0)")
+    p.add_argument("--initial", default=None, metavar="POLICY",
+                   help="--workspace-dagger: round 0's policy, already trained by this recipe on these bags "
+                        "(continues a DAgger run: the rounds draw their targets from --seed)")
     p.add_argument("--targets-per-round", type=int, default=300,
                    help="--workspace-dagger: fresh targets per round (default: 300)")
     p.add_argument("--jobs", type=int, default=None, help="relabelling worker processes")
@@ -72,7 +75,7 @@ def run(args) -> int:
     from arm_sim.progress import Progress
     import dataclasses
 
-    from xcsf_policy.policy import profile_settings, train_policy, xcsf_params_for
+    from xcsf_policy.policy import XCSFPolicy, profile_settings, train_policy, xcsf_params_for
 
     from pathlib import Path
 
@@ -89,6 +92,8 @@ def run(args) -> int:
     number("--targets-per-round", args.targets_per_round, 1, integer=True)
     if args.dagger and args.workspace_dagger:
         raise ValueError("--dagger and --workspace-dagger are two different loops: give one")
+    if args.initial and not args.workspace_dagger:
+        raise ValueError("--initial is round 0's policy of --workspace-dagger: give --workspace-dagger too")
     number("--seed", args.seed, 0, integer=True)
     number("--error-gain", args.error_gain, 0, low_open=True)
     number("--velocity-bound", args.velocity_bound, 0, low_open=True)
@@ -123,6 +128,7 @@ def run(args) -> int:
             seed=args.seed, jobs=default_jobs() if args.jobs is None else args.jobs,
             relabel_out=args.relabel_out or str(args.out) + ".relabelled", max_states=args.max_states,
             profile=args.profile, on_round=report_ws, settings=settings, xcsf_params=xp,
+            initial=XCSFPolicy.load(args.initial) if args.initial else None,
             iterations=args.iterations, condense=args.condense, members=args.members).policy
         print(f"  kept round {policy.provenance['workspace_dagger_best_round']} (best success on V, then mean J)")
     elif args.dagger > 0:

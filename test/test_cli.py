@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from helpers import ROOT, run_without_ros
@@ -100,6 +101,24 @@ def test_train_workspace_dagger_writes_its_rounds_and_labels(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_train_workspace_dagger_continues_from_an_initial_policy(tmp_path, capsys):
+    """--initial: round 0 is the given policy (not retrained); --initial alone is refused."""
+    small = ["--profile", "workspace", "--bags", str(ROOT / "bags" / "demos_L"), "--iterations", "1000",
+             "--condense", "200", "--members", "2", "--population", "40", "--jobs", "1"]
+    first = tmp_path / "first.npz"
+    assert main(["train", *small, "--out", str(first)]) == 0
+    out = tmp_path / "next.npz"
+    assert main(["train", *small, "--out", str(out), "--seed", "1", "--workspace-dagger", "1",
+                 "--targets-per-round", "2", "--max-states", "3", "--initial", str(first)]) == 0
+    from xcsf_policy.policy import XCSFPolicy
+    rounds = XCSFPolicy.load(out).provenance["workspace_dagger"]
+    assert [r["round"] for r in rounds] == [0, 1] and rounds[0]["train_time_s"] < 0.5
+    np.testing.assert_array_equal(XCSFPolicy.load(tmp_path / "next.npz.round0.npz").get_param_vector(),
+                                  XCSFPolicy.load(first).get_param_vector())
+    assert main(["train", *small, "--out", str(tmp_path / "x.npz"), "--initial", str(first)]) != 0
+    assert "--initial" in capsys.readouterr().err
+
+
 def test_tune_threads_do_not_change_the_result(tmp_path, capsys):
     policy = ROOT / "policies" / "pi_dagger.npz"
     runs = []
