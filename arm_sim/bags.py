@@ -1,8 +1,8 @@
 """Episode bags: one reader/writer for the simulator node, demonstrations and training.
 
-An episode bag is a rosbag2 (v9) MCAP folder, zstd chunks with their CRCs, written from CDR bytes with
-the `mcap` library's Writer, readable by rosbags, `ros2 bag` (apt Jazzy) and Foxglove.  Topics, in time
-order:
+An episode bag is a rosbag2 (v9) MCAP folder, zstd chunks with their CRCs, written from CDR bytes
+with the `mcap` library's Writer, readable by rosbags, `ros2 bag` (apt Jazzy) and Foxglove.
+Topics, in time order:
 
     /arm/episode_info    std_msgs/String (JSON)       first message: format, parameters, who drives
     /arm/state           adaptive_reach/ArmState      K + 1 states (step 0 = the start)
@@ -11,10 +11,11 @@ order:
     /arm/label           adaptive_reach/MuscleCommand optional: a planner's command at each state
     /arm/episode_result  adaptive_reach/EpisodeResult last message (absent if the episode was cut)
 
-The parameters are also in metadata.yaml's custom_data.  Because the info message comes first and chunks
-are flushed while recording, a process killed mid-episode leaves a folder whose complete chunks
-`read_episodes` still reads (the episode then has no result) and that `repair_bag` rewrites whole.
-Shapes: K control steps; q, qd, hand, hand_velocity (K+1, 2); a (K+1, 6); u, labels (K, 6); t (K+1,) s.
+The parameters are also in metadata.yaml's custom_data.  Because the info message comes first and
+chunks are flushed while recording, a process killed mid-episode leaves a folder whose complete
+chunks `read_episodes` still reads (the episode then has no result) and that `repair_bag` rewrites
+whole.  Shapes: K control steps; q, qd, hand, hand_velocity (K+1, 2); a (K+1, 6); u, labels (K, 6);
+t (K+1,) s.
 """
 
 from __future__ import annotations
@@ -47,13 +48,14 @@ TOPICS = {
     "/arm/label": "adaptive_reach/msg/MuscleCommand",
     "/arm/episode_result": "adaptive_reach/msg/EpisodeResult",
 }
-#: Deterministic clock origin of offline episodes (ns): 2011-07-12, the GECCO 2011 paper's conference.
+#: Deterministic clock origin of offline episodes (ns): 2011-07-12, the GECCO 2011 paper's
+#: conference.
 OFFLINE_EPOCH_NS = 1_310_428_800 * 1_000_000_000
 
 
-# ---------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 # metadata.yaml without ruamel
-# ---------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 _PLAIN = re.compile(r"[A-Za-z_/][A-Za-z0-9_./-]*")
 _YAML_WORDS = {"true", "false", "yes", "no", "on", "off", "null", "y", "n", "~"}
 
@@ -64,9 +66,9 @@ def _scalar(v) -> str:
 
 @lru_cache(maxsize=4096)
 def _scalar_str(v: str) -> str:
-    """_scalar_text of a string: a bag's metadata.yaml repeats the same names, types and QoS values in
-    every bag (~110 scalars a close, ~0.3 ms of its ~1 ms).  (Strings only: numbers such as 0.0 and
-    -0.0 are equal keys with different texts.)"""
+    """_scalar_text of a string, cached: a bag's metadata.yaml repeats the same names, types and
+    QoS values in every bag.  (Strings only: numbers such as 0.0 and -0.0 are equal keys with
+    different texts.)"""
     return _scalar_text(v)
 
 
@@ -105,7 +107,8 @@ def yaml_block(data, indent: int = 0) -> str:
     elif isinstance(data, list) and data:
         for v in data:
             if isinstance(v, (dict, list)) and v:
-                out.append(f"{pad}- {yaml_block(v, indent + 2)[indent + 2:]}")   # first line after the dash
+                # the first line goes after the dash
+                out.append(f"{pad}- {yaml_block(v, indent + 2)[indent + 2:]}")
             else:
                 out.append(f"{pad}- {_inline(v)}\n")
     else:
@@ -179,17 +182,17 @@ class Episode:
         return ArmParams.from_dict(d) if d else None
 
 
-# ---------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 # Writing
-# ---------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 def _point(store, xy, z: float = 0.0):
     return store.types["geometry_msgs/msg/Point"](x=float(xy[0]), y=float(xy[1]), z=float(z))
 
 
 @lru_cache(maxsize=None)
 def _definition(msgtype: str) -> tuple[str, str]:
-    """(ros2msg definition, RIHS01 hash) of a message type, generated once per process rather than for
-    every connection of every bag."""
+    """(ros2msg definition, RIHS01 hash) of a message type, generated once per process rather
+    than for every connection of every bag."""
     store = typestore()
     return store.generate_msgdef(msgtype, ros_version=2)[0], store.hash_rihs01(msgtype)
 
@@ -311,12 +314,12 @@ class EpisodeBagWriter:
     """Streams one episode into a new rosbag2 MCAP folder.
 
     Use as a context manager or call close().
-    info: JSON-able dict (controller, policy_version, episode_id, target, anything else); params: the
-    plant parameters, stored in the info message and in metadata.yaml.
+    info: JSON-able dict (controller, policy_version, episode_id, target, anything else); params:
+    the plant parameters, stored in the info message and in metadata.yaml.
     flush_every: messages per chunk (each flush() closes the pending chunk and hands it to the OS).
-    fsync: also os.fsync at every flush (power-loss safety, ~2-10 ms each).  A flushed chunk survives a
-    kill of the process without it (the page cache does), so a live recorder passes False and syncs
-    once at the end with close(sync=True).
+    fsync: also os.fsync at every flush (power-loss safety, milliseconds each).  A flushed chunk
+    survives a kill of the process without it (the page cache does), so a live recorder passes
+    False and syncs once at the end with close(sync=True).
     """
 
     def __init__(self, path: str | os.PathLike, params: ArmParams, info: dict,
@@ -345,8 +348,8 @@ class EpisodeBagWriter:
         self._write_bytes(topic, t_ns, self._store.serialize_cdr(msg, TOPICS[topic]))
 
     def _write_bytes(self, topic: str, t_ns: int, data: bytes) -> None:
-        """One message's CDR (states and commands: arm_sim.cdr, the same bytes as rosbags' serialiser
-        in a tenth of the time; the rest through rosbags)."""
+        """One message's CDR (states and commands: arm_sim.cdr, the same bytes as rosbags'
+        serialiser in a tenth of the time; the rest through rosbags)."""
         self._writer.write(self._conns[topic], int(t_ns), data)
         self._since_flush += 1
         if self._since_flush >= self._flush_every:
@@ -368,18 +371,18 @@ class EpisodeBagWriter:
     def info(self, t_ns: int) -> None:
         """The episode_info message; write it first."""
         self._t0 = int(t_ns)
-        self._write("/arm/episode_info", t_ns,
-                    self._store.types["std_msgs/msg/String"](data=json.dumps(self._info, sort_keys=True)))
+        text = json.dumps(self._info, sort_keys=True)
+        self._write("/arm/episode_info", t_ns, self._store.types["std_msgs/msg/String"](data=text))
         self.flush()
 
     def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, in_goal: bool,
               data: Optional[bytes] = None) -> None:
-        """One ArmState (and the matching JointState).  data: the ArmState's CDR if the caller encoded
-        it already (the simulator node records the bytes it publishes: cdr.encode_arm_state of these
-        values with this bag's target and episode id), written as given."""
+        """One ArmState (and the matching JointState).  data: the ArmState's CDR if the caller
+        encoded it already (the simulator node records the bytes it publishes: cdr.encode_arm_state
+        of these values with this bag's target and episode id), written as given."""
         if data is None:
-            data = cdr.encode_arm_state(t_ns, q, qd, a, hand, hand_velocity, self.target, self.episode_id,
-                                        step, in_goal)
+            data = cdr.encode_arm_state(t_ns, q, qd, a, hand, hand_velocity, self.target,
+                                        self.episode_id, step, in_goal)
         self._write_bytes("/arm/state", t_ns, data)
         self._write_bytes("/joint_states", t_ns, cdr.encode_joint_state(t_ns, JOINT_NAMES, q, qd))
 
@@ -429,7 +432,8 @@ class EpisodeBagWriter:
 
 def write_episode(path: str | os.PathLike, params: ArmParams, episode: Episode,
                   t0_ns: Optional[int] = None, extra_info: Optional[dict] = None) -> Path:
-    """Write a whole Episode as a bag folder (offline demonstrations, relabelled data); returns path.
+    """Write a whole Episode as a bag folder (offline demonstrations, relabelled data); returns
+    path.
 
     Timestamps: t0_ns (default: a deterministic offline clock from the episode id) + episode.t.
     """
@@ -463,12 +467,12 @@ def write_episode(path: str | os.PathLike, params: ArmParams, episode: Episode,
     return Path(path)
 
 
-# ---------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 # Reading
-# ---------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 @dataclass
 class BagContents:
-    """What one bag file holds: its episodes, message counts per topic and whether it was cut short."""
+    """What one bag file holds: its episodes, messages per topic, whether it was cut short."""
 
     path: Path
     episodes: list
@@ -481,7 +485,7 @@ class BagContents:
 
 
 def find_bag_files(path: str | os.PathLike) -> list[Path]:
-    """The .mcap files of a bag folder, a bare .mcap file, or a directory of bag folders (sorted)."""
+    """The .mcap files of a bag folder, a bare .mcap file, or a folder of bag folders (sorted)."""
     if not str(path):
         raise FileNotFoundError("no bag path given (the episode was not recorded)")
     path = Path(path)
@@ -507,9 +511,10 @@ _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER = 0x03, 0x04, 0x05, 
 
 
 def _one_record(head: bytes, body: bytes, **options) -> list:
-    """The records mcap's StreamReader reads from one top-level record held in memory (a chunk: the
-    records inside it, its CRC checked when it has one).  Every read is bounded by the record's bytes,
-    so a damaged length field cannot make the reader allocate more than the file holds."""
+    """The records mcap's StreamReader reads from one top-level record held in memory (a chunk:
+    the records inside it, its CRC checked when it has one).  Every read is bounded by the
+    record's bytes, so a damaged length field cannot make the reader allocate more than the file
+    holds."""
     import io
     from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
@@ -517,7 +522,8 @@ def _one_record(head: bytes, body: bytes, **options) -> list:
     stream = io.BytesIO(head + body)
     out = []
     try:
-        for rec in StreamReader(stream, skip_magic=True, record_size_limit=len(body), **options).records:
+        reader = StreamReader(stream, skip_magic=True, record_size_limit=len(body), **options)
+        for rec in reader.records:
             out.append(rec)
     except EndOfFile:
         if stream.tell() < len(head) + len(body):
@@ -526,11 +532,13 @@ def _one_record(head: bytes, body: bytes, **options) -> list:
 
 
 def _chunk_problem(chunk) -> str:
-    """Why a chunk cannot be decompressed safely ("" if it can): the size it declares, its compression."""
+    """Why a chunk cannot be decompressed safely ("" if it can): the size it declares, its
+    compression."""
     if chunk.compression not in ("", "zstd", "lz4"):
         return f"unknown compression {chunk.compression[:40]!r}"
     if not 0 <= chunk.uncompressed_size <= MAX_CHUNK_BYTES:
-        return f"declares {chunk.uncompressed_size} bytes uncompressed (at most {MAX_CHUNK_BYTES} are read)"
+        return (f"declares {chunk.uncompressed_size} bytes uncompressed (at most "
+                f"{MAX_CHUNK_BYTES} are read)")
     if chunk.compression == "zstd":
         import zstandard
         try:
@@ -538,19 +546,22 @@ def _chunk_problem(chunk) -> str:
         except zstandard.ZstdError as exc:
             return f"not a zstd frame ({exc})"
         if size >= 0 and size != chunk.uncompressed_size:
-            return f"its zstd frame holds {size} bytes, the chunk declares {chunk.uncompressed_size}"
+            return (f"its zstd frame holds {size} bytes, the chunk declares "
+                    f"{chunk.uncompressed_size}")
     elif chunk.compression == "" and len(chunk.data) != chunk.uncompressed_size:
         return f"holds {len(chunk.data)} bytes, declares {chunk.uncompressed_size}"
     return ""
 
 
-#: How deep below a folder find_bag_files looks (a bag folder, a folder of bag folders, one more level).
+#: How deep below a folder find_bag_files looks (a bag folder, a folder of bag folders, one more
+#: level).
 BAG_SEARCH_DEPTH = 3
 
 
 def _mcap_files_below(root: Path) -> list[Path]:
-    """The .mcap files at most BAG_SEARCH_DEPTH folders below root, hidden folders skipped (sorted):
-    `bag info .` in a checkout or `bag info /` no longer walks a whole tree (.venv, /usr)."""
+    """The .mcap files at most BAG_SEARCH_DEPTH folders below root, hidden folders skipped
+    (sorted): `bag info .` in a checkout or `bag info /` does not walk a whole tree (.venv,
+    /usr)."""
     out = []
     base = len(root.parts)
     for folder, dirs, names in os.walk(root):
@@ -561,9 +572,9 @@ def _mcap_files_below(root: Path) -> list[Path]:
 
 
 def _iter_records(fh, size: int):
-    """("record", Schema | Channel | Message), ("footer", None), ("damaged", reason) for a chunk or a
-    record that is dropped (the reading goes on after it), and ("error", reason) where the readable
-    part ends (a cut or a length field that points past the end of the file).
+    """("record", Schema | Channel | Message), ("footer", None), ("damaged", reason) for a chunk or
+    a record that is dropped (the reading goes on after it), and ("error", reason) where the
+    readable part ends (a cut or a length field that points past the end of the file).
 
     The top-level records are framed here (opcode, length: the MCAP format) and each is parsed by
     mcap's StreamReader from its own bytes; a chunk's CRC (written by EpisodeBagWriter; 0 in bags
@@ -575,14 +586,15 @@ def _iter_records(fh, size: int):
     while True:
         head = fh.read(_RECORD_HEAD.size)
         if len(head) < _RECORD_HEAD.size:
-            yield ("error", f"cut at byte {pos} of {size}: no MCAP footer (the writer did not close the file)"
-                   if not head else f"cut at byte {pos} of {size}, inside a record header")
+            where = f"cut at byte {pos} of {size}"
+            yield ("error", f"{where}: no MCAP footer (the writer did not close the file)"
+                   if not head else f"{where}, inside a record header")
             return
         opcode, length = _RECORD_HEAD.unpack(head)
         left = size - pos - _RECORD_HEAD.size
         if length > left:
-            yield ("error", f"record at byte {pos} (opcode 0x{opcode:02x}) declares {length} bytes, "
-                   f"{left} are left: the file is cut or this length is damaged")
+            yield ("error", f"record at byte {pos} (opcode 0x{opcode:02x}) declares {length} "
+                   f"bytes, {left} are left: the file is cut or this length is damaged")
             return
         body = fh.read(length)
         pos += _RECORD_HEAD.size + length
@@ -598,12 +610,14 @@ def _iter_records(fh, size: int):
                     raise ValueError("not a chunk")
                 problem = _chunk_problem(chunk)
                 if problem:
-                    yield ("damaged", f"chunk at byte {pos - length - _RECORD_HEAD.size} dropped: {problem}")
+                    start = pos - length - _RECORD_HEAD.size
+                    yield ("damaged", f"chunk at byte {start} dropped: {problem}")
                     continue
                 recs = _one_record(head, body, validate_crcs=True)
             else:
                 recs = _one_record(head, body)
-        except Exception as exc:  # noqa: BLE001 - any decoder error: this record is damaged, the next is read
+        # any decoder error: this record is damaged, the next is read
+        except Exception as exc:  # noqa: BLE001
             what = "chunk" if opcode == _OP_CHUNK else "record"
             yield ("damaged", f"{what} at byte {pos - length - _RECORD_HEAD.size} dropped: "
                    f"{type(exc).__name__}: {str(exc)[:200]}")
@@ -650,8 +664,8 @@ def read_bag_file(path: str | os.PathLike, keep_raw: bool = False) -> BagContent
                 channels.setdefault(rec.id, rec)
             else:
                 pending.append(rec)
-    # Channels are resolved once the whole file is read: the summary section repeats every schema and
-    # channel, so messages after a damaged first chunk keep theirs.
+    # Channels are resolved once the whole file is read: the summary section repeats every schema
+    # and channel, so messages after a damaged first chunk keep theirs.
     for rec in pending:
         ch = channels.get(rec.channel_id)
         if ch is None:
@@ -663,9 +677,12 @@ def read_bag_file(path: str | os.PathLike, keep_raw: bool = False) -> BagContent
             raw.append((ch.topic, msgtype, rec.log_time, bytes(rec.data)))
         if ch.topic in TOPICS and msgtype == TOPICS[ch.topic]:
             try:
-                msgs.append((ch.topic, rec.log_time, store.deserialize_cdr(bytes(rec.data), msgtype)))
-            except Exception as exc:  # noqa: BLE001 - an undecodable message is damage, not a crash
-                damage.append(f"{ch.topic} message at {rec.log_time} ns undecodable: {type(exc).__name__}")
+                msg = store.deserialize_cdr(bytes(rec.data), msgtype)
+            except Exception as exc:  # noqa: BLE001 - an undecodable message: damage, not a crash
+                damage.append(f"{ch.topic} message at {rec.log_time} ns undecodable: "
+                              f"{type(exc).__name__}")
+                continue
+            msgs.append((ch.topic, rec.log_time, msg))
     if not footer and not truncated:
         truncated, error = True, "no MCAP footer (the writer did not close the file)"
     if damage:
@@ -675,7 +692,8 @@ def read_bag_file(path: str | os.PathLike, keep_raw: bool = False) -> BagContent
     for e in episodes:
         reasons = damage + ([e.damage] if e.damage else [])
         if reasons:
-            e.damage = "; ".join(reasons[:3]) + (f" (and {len(reasons) - 3} more)" if len(reasons) > 3 else "")
+            more = f" (and {len(reasons) - 3} more)" if len(reasons) > 3 else ""
+            e.damage = "; ".join(reasons[:3]) + more
     return BagContents(path=path, episodes=episodes, topic_counts=counts, topic_types=types,
                        truncated=truncated, error=error, raw=raw, damage=damage)
 
@@ -686,7 +704,8 @@ def _step_gap(steps) -> str:
         return ""
     missing = sorted(set(range(int(steps[-1]) + 1)) - set(steps))
     if missing:
-        return f"states missing inside the episode (steps {missing[:5]}{' ...' if len(missing) > 5 else ''})"
+        more = " ..." if len(missing) > 5 else ""
+        return f"states missing inside the episode (steps {missing[:5]}{more})"
     return "states recorded twice or not from step 0"
 
 
@@ -701,11 +720,13 @@ def _assemble(msgs, path: Path) -> list[Episode]:
             except json.JSONDecodeError as exc:
                 raise BagError(f"{path}: episode_info is not JSON ({exc})") from None
             if info.get("format") != BAG_FORMAT:
-                raise BagError(f"{path}: not an adaptive_reach episode bag (format {info.get('format')!r})")
+                raise BagError(f"{path}: not an adaptive_reach episode bag "
+                               f"(format {info.get('format')!r})")
             version = info.get("format_version")
             if not isinstance(version, int) or version > BAG_FORMAT_VERSION:
-                raise BagError(f"{path}: episode bag format version {version!r} is newer than this "
-                               f"software reads ({BAG_FORMAT_VERSION}); update adaptive_reach")
+                raise BagError(f"{path}: episode bag format version {version!r} is newer than "
+                               f"this software reads ({BAG_FORMAT_VERSION}); update "
+                               "adaptive_reach")
             current = int(info.get("episode_id", 0))
             infos[current] = (t_ns, info)
         elif topic == "/arm/state":
@@ -724,9 +745,10 @@ def _assemble(msgs, path: Path) -> list[Episode]:
             # Cut before its first state was flushed: the episode is known, with nothing recorded.
             target = np.asarray(info.get("target", [math.nan, math.nan]), dtype=float)
             e2, e6 = np.zeros((0, 2)), np.zeros((0, 6))
-            episodes.append(Episode(episode_id=eid, target=target, controller=info.get("controller", ""),
-                                    policy_version=int(info.get("policy_version", 0)), t=np.zeros(0), q=e2,
-                                    qd=e2, a=e6, hand=e2, hand_velocity=e2, u=e6, info=info, path=str(path)))
+            episodes.append(Episode(
+                episode_id=eid, target=target, controller=info.get("controller", ""),
+                policy_version=int(info.get("policy_version", 0)), t=np.zeros(0), q=e2, qd=e2,
+                a=e6, hand=e2, hand_velocity=e2, u=e6, info=info, path=str(path)))
             continue
         st.sort(key=lambda x: x[1].step)
         gap = _step_gap([int(m.step) for _, m in st])
@@ -739,8 +761,9 @@ def _assemble(msgs, path: Path) -> list[Episode]:
         c = sorted(cmds.get(eid, []), key=lambda m: m.step)
         n_states = len(st)
         lab = sorted(labels.get(eid, []), key=lambda m: m.step)
-        # A relabelled episode pairs every (visited) state with a label; a trajectory's last state has
-        # no command, and a cut recording can hold a command without its resulting state: whole steps only.
+        # A relabelled episode pairs every (visited) state with a label; a trajectory's last state
+        # has no command, and a cut recording can hold a command without its resulting state:
+        # whole steps only.
         last = n_states if lab else n_states - 1
         c = [m for m in c if m.step < last]
         u = np.array([np.asarray(m.excitation, dtype=float) for m in c]).reshape(-1, 6)
@@ -760,11 +783,15 @@ def _assemble(msgs, path: Path) -> list[Episode]:
                 duration=res.duration, reached=bool(res.reached), steps=int(res.steps),
                 final_distance=res.final_distance, controller=res.controller,
                 policy_version=int(res.policy_version), episode_id=int(res.episode_id),
-                missed_deadlines=int(res.missed_deadlines), bag_path=res.bag_path, outcome=res.outcome)
-        target = np.asarray(info.get("target", [st[0][1].target.x, st[0][1].target.y]), dtype=float)
+                missed_deadlines=int(res.missed_deadlines), bag_path=res.bag_path,
+                outcome=res.outcome)
+        first = st[0][1].target
+        target = np.asarray(info.get("target", [first.x, first.y]), dtype=float)
+        controller = info.get("controller", c[0].controller if c else "")
         episodes.append(Episode(
-            episode_id=eid, target=target, controller=info.get("controller", c[0].controller if c else ""),
-            policy_version=int(info.get("policy_version", 0)), t=t[:k + 1], q=q[:k + 1], qd=qd[:k + 1],
+            episode_id=eid, target=target, controller=controller,
+            policy_version=int(info.get("policy_version", 0)), t=t[:k + 1], q=q[:k + 1],
+            qd=qd[:k + 1],
             a=a[:k + 1], hand=hand[:k + 1], hand_velocity=hv[:k + 1], u=u[:k], labels=lab_u,
             labeller=labeller, result=summary, info=info, path=str(path), damage=gap))
     return episodes
@@ -774,7 +801,8 @@ def read_episodes(path: str | os.PathLike, complete_only: bool = False,
                   allow_damaged: bool = True) -> list[Episode]:
     """All episodes of a bag folder, a .mcap file or a directory of bag folders, in path order.
 
-    Cut recordings give their whole steps (result None); complete_only=True keeps finished episodes.
+    Cut recordings give their whole steps (result None); complete_only=True keeps finished
+    episodes.
     A damaged chunk is dropped with its reason in Episode.damage; allow_damaged=False refuses such
     an episode instead (BagError naming the bag and the damage: training must not learn from it).
     Raises BagError for corrupt or foreign files and bags of a newer format version.
@@ -786,8 +814,9 @@ def read_episodes(path: str | os.PathLike, complete_only: bool = False,
             if complete_only and not e.complete:
                 continue
             if e.damage and not allow_damaged:
-                raise BagError(f"{f}: episode {e.episode_id} is damaged ({e.damage}); `adaptive-reach bag "
-                               f"repair` keeps its readable part, or remove the bag")
+                raise BagError(f"{f}: episode {e.episode_id} is damaged ({e.damage}); "
+                               "`adaptive-reach bag repair` keeps its readable part, or remove "
+                               "the bag")
             out.append(e)
     return out
 
@@ -812,17 +841,18 @@ def bag_info(path: str | os.PathLike) -> str:
         if c.damage and c.error and c.error not in c.damage:
             lines.append(f"  cut short: {c.error}")
         for topic in sorted(c.topic_counts):
-            lines.append(f"  {topic:<22} {c.topic_types.get(topic, ''):<36} {c.topic_counts[topic]:>6} msgs")
+            kind = c.topic_types.get(topic, "")
+            lines.append(f"  {topic:<22} {kind:<36} {c.topic_counts[topic]:>6} msgs")
         for e in c.episodes:
+            head = f"  episode {e.episode_id}: target ({e.target[0]:+.3f}, {e.target[1]:+.3f}) "
+            who = e.controller or "?"
             if e.result is not None:
                 r = e.result
-                lines.append(f"  episode {e.episode_id}: target ({e.target[0]:+.3f}, {e.target[1]:+.3f}) "
-                             f"controller {e.controller or '?'} v{e.policy_version}  J={r.cost:+.5f} "
-                             f"{'reached' if r.reached else r.outcome or 'not reached'} "
+                how = "reached" if r.reached else r.outcome or "not reached"
+                lines.append(f"{head}controller {who} v{e.policy_version}  J={r.cost:+.5f} {how} "
                              f"in {r.duration:.2f} s, effort {r.effort:.3g}")
             else:
-                lines.append(f"  episode {e.episode_id}: target ({e.target[0]:+.3f}, {e.target[1]:+.3f}) "
-                             f"controller {e.controller or '?'}  {e.steps} steps recorded, no result "
+                lines.append(f"{head}controller {who}  {e.steps} steps recorded, no result "
                              f"(recording was cut)")
             if e.damage:
                 lines.append(f"    damaged: {e.damage}")
@@ -841,8 +871,8 @@ def _episode_line(e: Episode) -> str:
         return f"{e.controller or '?'} {len(e.labels)} states labelled by {e.labeller or '?'}"
     if r is None:
         return f"{e.controller or '?'} {e.steps} steps, no result (cut)"
-    return (f"{e.controller or '?'} J={r.cost:+.5f} {'reached' if r.reached else r.outcome or 'not reached'}"
-            f" in {r.duration:.2f} s")
+    how = "reached" if r.reached else r.outcome or "not reached"
+    return f"{e.controller or '?'} J={r.cost:+.5f} {how} in {r.duration:.2f} s"
 
 
 def bag_summary(path: str | os.PathLike, limit: int = 10) -> str:
@@ -865,8 +895,9 @@ def bag_summary(path: str | os.PathLike, limit: int = 10) -> str:
     for c in contents:
         for t, n in c.topic_counts.items():
             topics[t] = topics.get(t, 0) + n
-    lines = [f"{path}: {len(files)} bag files, {size / 2**20:.1f} MiB; {states.count('complete')} complete, "
-             f"{states.count('cut short')} cut short, {states.count('DAMAGED')} damaged",
+    lines = [f"{path}: {len(files)} bag files, {size / 2**20:.1f} MiB; "
+             f"{states.count('complete')} complete, {states.count('cut short')} cut short, "
+             f"{states.count('DAMAGED')} damaged",
              f"  episodes: {len(episodes)}, {len(done)} with a result, "
              f"{sum(e.result.reached for e in done)} reached, "
              f"{sum(len(e.labels) for e in episodes if e.labels is not None):,} labelled states; "
@@ -874,8 +905,8 @@ def bag_summary(path: str | os.PathLike, limit: int = 10) -> str:
     if done:
         J = np.array([e.result.cost for e in done])
         d = np.array([e.result.duration for e in done])
-        lines.append(f"  J: mean {J.mean():+.5f}, min {J.min():+.5f}, max {J.max():+.5f}; duration: mean "
-                     f"{d.mean():.2f} s, max {d.max():.2f} s")
+        lines.append(f"  J: mean {J.mean():+.5f}, min {J.min():+.5f}, max {J.max():+.5f}; "
+                     f"duration: mean {d.mean():.2f} s, max {d.max():.2f} s")
     lines.append("  messages: " + ", ".join(f"{t} {n:,}" for t, n in sorted(topics.items())))
     bad = [(f, c, st) for f, c, st in zip(files, contents, states) if st != "complete"]
     for f, c, st in bad:
@@ -948,7 +979,8 @@ def repair_bag(path: str | os.PathLike, out: Optional[str | os.PathLike] = None)
 
 def episodes_from_rollout(p: ArmParams, res, controller: str, policy_version: int = 0,
                           first_id: int = 1, info: Optional[dict] = None) -> list[Episode]:
-    """Episodes (with results) from a recorded arm_sim.task.RolloutResult (rollout(..., record=True))."""
+    """Episodes (with results) from a recorded arm_sim.task.RolloutResult (rollout(...,
+    record=True))."""
     from .plant import hand_velocity
 
     if res.trajectories is None:
@@ -967,8 +999,9 @@ def episodes_from_rollout(p: ArmParams, res, controller: str, policy_version: in
         out.append(Episode(
             episode_id=eid, target=np.array(res.targets[b]), controller=controller,
             policy_version=int(policy_version), t=np.arange(n + 1) * p.dt_control, q=tr["q"],
-            qd=tr["qd"], a=tr["a"], hand=tr["hand"], hand_velocity=hand_velocity(p, tr["q"], tr["qd"]),
-            u=tr["u"], result=summary, info=dict(info or {})))
+            qd=tr["qd"], a=tr["a"], hand=tr["hand"],
+            hand_velocity=hand_velocity(p, tr["q"], tr["qd"]), u=tr["u"], result=summary,
+            info=dict(info or {})))
     return out
 
 
