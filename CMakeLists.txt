@@ -81,9 +81,7 @@ install(PROGRAMS
 install(DIRECTORY launch config DESTINATION share/${PROJECT_NAME})
 # The shipped policies (the policy node's default, xcsf_policy.DEFAULT_POLICY, is looked for here when
 # it is not found from the working directory); tuned versions saved at runtime stay out.
-install(DIRECTORY policies DESTINATION share/${PROJECT_NAME}
-  FILES_MATCHING PATTERN "*.npz"
-  PATTERN "versions" EXCLUDE)
+install(DIRECTORY policies DESTINATION share/${PROJECT_NAME} PATTERN "versions" EXCLUDE)
 
 ament_export_dependencies(rosidl_default_runtime)
 ament_package()
