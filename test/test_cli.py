@@ -19,6 +19,7 @@ def test_plan_json_holds_the_contract_fields(tmp_path, capsys):
     assert "J=" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_train_takes_several_bag_folders_and_the_input_settings(tmp_path, capsys):
     from arm_sim import bags
     from xcsf_policy.policy import XCSFPolicy
@@ -35,6 +36,7 @@ def test_train_takes_several_bag_folders_and_the_input_settings(tmp_path, capsys
     assert main(["train", "--bags", str(tmp_path / "nothing"), "--out", str(out)]) == 1
 
 
+@pytest.mark.slow
 def test_evaluate_json_and_map(tmp_path, capsys):
     out, png = tmp_path / "ev.json", tmp_path / "map.png"
     policy = ROOT / "policies" / "pi_dagger.npz"
@@ -68,6 +70,7 @@ def test_tune_writes_a_policy_and_iteration_costs(tmp_path):
 
 @pytest.mark.parametrize("profile, weighting, goal_weight, elite, sigma2", [
     (None, "protected", 0.2, 0.2, 0.001), ("paper", "binary", 0.0, 0.8, 0.1)])
+@pytest.mark.slow
 def test_tune_takes_its_settings_from_the_profile(tmp_path, profile, weighting, goal_weight, elite, sigma2):
     """tune's defaults are the measured profile's; --profile paper gives Marin & Sigaud's; an option
     given explicitly wins over either."""
@@ -119,6 +122,7 @@ def test_train_workspace_dagger_continues_from_an_initial_policy(tmp_path, capsy
     assert "--initial" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_tune_threads_do_not_change_the_result(tmp_path, capsys):
     policy = ROOT / "policies" / "pi_dagger.npz"
     runs = []

@@ -56,6 +56,7 @@ def bag_dirs(path):
     return sorted(d for d in path.iterdir() if d.is_dir())
 
 
+@pytest.mark.slow
 def test_the_cluster_listens_on_loopback_only(cluster):
     assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
     workers = cluster.scheduler.workers      # the scheduler's own state (scheduler_info is a lagging copy)
