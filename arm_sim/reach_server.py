@@ -8,7 +8,10 @@ simulator's /arm/episode_result ends it.  A new goal (action or /goal) pre-empts
 cancellation is honoured between steps.  An episode the simulator no longer runs (it died, or was
 restarted: its states are of other episodes for SIM_LOST_TIMEOUT s) or that gets no state at all for
 SIM_SILENT_TIMEOUT s ends as "aborted" with the reason (lost_result), instead of waiting for a result
-that cannot come.
+that cannot come.  A /goal has no answer channel of its own, only the simulator's EpisodeResult
+of its episode: one whose episode never started (no /arm/reset reply, the reset refused, no
+simulator, or pre-empted before it started) gets an EpisodeResult published by this node
+instead (goal_not_started).
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ RESULT_TIMEOUT = 1.0
 #: 120 s).  A resent reset pre-empts the episode the lost reply belonged to, as any new goal does.
 RESET_REPLY_TIMEOUT = 1.0
 RESET_ATTEMPTS = 3
+#: How long (s) a new episode waits for the /arm/reset service before it ends unstarted.
+SIM_WAIT_TIMEOUT = 5.0
 
 #: A running episode whose simulator publishes only states of other episodes (idle ones, episode 0, from
 #: a restarted simulator) for this long (s) is over for the simulator: it ends as "aborted".  The normal
@@ -128,13 +133,18 @@ class ReachServer:
         # states in and commands out as raw CDR (arm_sim.cdr): the control loop's hot path
         node.create_subscription(ArmState, "arm/state", self.state_callback, convert.STATE_QOS, raw=True)
         node.create_subscription(EpisodeResult, "arm/episode_result", self.result_callback, convert.RELIABLE)
-        self.goal_relay = None
+        self.goal_relay = self.result_pub = None
         if goal_topic:
             node.create_subscription(PointStamped, "goal", self.goal_callback, convert.RELIABLE)
             # Every /goal this node drives, re-published as received (same stamp) on <node>/goal_accepted:
             # a long-lived publisher that listeners such as the tuner matched long ago, whereas a
             # short-lived /goal publisher (a `goal --topic` command) may reach some of them only.
             self.goal_relay = node.create_publisher(PointStamped, f"{node.get_name()}/goal_accepted",
+                                                    convert.RELIABLE)
+            # A /goal's end is its episode's EpisodeResult on /arm/episode_result, where its
+            # senders (`goal --topic`, a monitor) look: the simulator publishes it for an episode
+            # it ran; this node one for an episode that never started (goal_not_started).
+            self.result_pub = node.create_publisher(EpisodeResult, "arm/episode_result",
                                                     convert.RELIABLE)
         self.action = None if not action else ActionServer(node, Reach, f"{node.get_name()}/reach",
                                    execute_callback=self.execute_callback,
@@ -177,7 +187,7 @@ class ReachServer:
         self.node.get_logger().info(f"/goal ({target[0]:.3f}, {target[1]:.3f}) -> new episode")
         if self.goal_relay is not None:
             self.goal_relay.publish(msg)
-        self.start_episode(target)
+        self.start_episode(target, topic_goal=True)
 
     def execute_callback(self, goal_handle):
         """Called once the episode is over (accepted_callback): build the action's result."""
@@ -218,21 +228,25 @@ class ReachServer:
         return self.start_episode(target, command=command, controller=controller, start=start)
 
     def start_episode(self, target: np.ndarray, goal_handle=None, command=None, controller=None,
-                      start=None) -> Future:
+                      start=None, topic_goal: bool = False) -> Future:
         """Start an episode towards target; returns a Future of (EpisodeResult or None, message).
 
         The episode pre-empts this node's running one.  Nothing here blocks or awaits: the reset's
-        answer, the states and the result arrive as callbacks.
+        answer, the states and the result arrive as callbacks.  topic_goal: for a /goal, whose
+        senders see only /arm/episode_result: if the episode never starts, its end is published
+        there (goal_not_started).
         """
         done = Future()
         pending = _Active(episode_id=-1, target=target, done=done, command=command or self._command,
                           controller=controller or self.controller, goal_handle=goal_handle,
                           start=start or self._start)
+        if topic_goal and self.result_pub is not None:
+            done.add_done_callback(lambda f: self._topic_goal_ended(pending, f))
         # Claim the episode before the reset answers, so this node's previous episode is known pre-empted.
         previous, self.active = self.active, pending
         if previous is not None and not previous.done.done():
             previous.done.set_result((None, "preempted by a newer goal"))
-        self._when_simulator_ready(pending, time.monotonic() + 5.0)
+        self._when_simulator_ready(pending, time.monotonic() + SIM_WAIT_TIMEOUT)
         return done
 
     def _when_simulator_ready(self, pending: _Active, deadline: float) -> None:
@@ -361,7 +375,31 @@ class ReachServer:
             fb.policy_version = int(self._version())
             act.goal_handle.publish_feedback(fb)
 
+    def _topic_goal_ended(self, pending: _Active, fut: Future, waited: bool = False) -> None:
+        """A /goal's episode is over: if it never started (no reset reply gave it an episode id,
+        no state of it came), publish its end (goal_not_started), as nothing else will."""
+        result_msg, message = fut.result()
+        if result_msg is not None or pending.episode_id >= 0:
+            return      # the simulator ran it: its EpisodeResult (or the restarted one's) ends it
+        reset = pending.reset_future
+        if message.startswith("preempted") and reset is not None and not reset.done() \
+                and not waited:
+            # pre-empted with its reset in flight: a reply may still come, and then the simulator
+            # started the episode and ends it itself ("preempted", by the newer goal's reset)
+            return _after(self.node, RESET_REPLY_TIMEOUT,
+                          lambda: self._topic_goal_ended(pending, fut, True))
+        if reset is not None and reset.done() and reset.exception() is None \
+                and reset.result() is not None and reset.result().success:
+            return
+        msg = goal_not_started(pending, int(self._version()), message)
+        self.node.get_logger().warning(
+            f"/goal ({pending.target[0]:.3f}, {pending.target[1]:.3f}) ended without an episode: "
+            f"{message}; published on /arm/episode_result as outcome {msg.outcome}, episode 0")
+        self.result_pub.publish(msg)
+
     def result_callback(self, msg: EpisodeResult):
+        if msg.episode_id == 0:
+            return      # a /goal that never started (goal_not_started): no episode ran on the arm
         self.last_result_episode = int(msg.episode_id)
         act = self.active
         if msg.controller == self.controller and self._on_result is not None:
@@ -405,6 +443,24 @@ def lost_result(act: _Active, policy_version: int, dt: float) -> EpisodeResult:
     msg.policy_version = int(policy_version)
     msg.episode_id = int(act.episode_id)
     msg.outcome = "aborted"
+    return msg
+
+
+def goal_not_started(act: _Active, policy_version: int, reason: str) -> EpisodeResult:
+    """The EpisodeResult a controller publishes for a /goal whose episode never started: episode 0
+    (no episode ran), outcome "preempted" if a newer goal took its place first, else "aborted" (the
+    simulator did not answer, refused the reset or is not running; the reason is in the node's
+    log); nothing measured (cost, effort and final distance NaN, 0 steps), no bag."""
+    msg = EpisodeResult()
+    msg.target = convert.point(act.target)
+    msg.cost = msg.effort = msg.final_distance = math.nan
+    msg.steps, msg.duration = 0, 0.0
+    msg.reached = False
+    msg.controller = act.controller
+    msg.policy_version = int(policy_version)
+    msg.episode_id = 0
+    msg.bag_path = ""
+    msg.outcome = "preempted" if reason.startswith("preempted") else "aborted"
     return msg
 
 

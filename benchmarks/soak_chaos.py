@@ -158,10 +158,13 @@ def reach_client(client, targets, rng, stop, tally, goal_timeout):
 
 def goal_client(client, targets, rng, stop, tally, goal_timeout, bringup, taken):
     """/goal points, as RViz sends them.  A /goal has no answer of its own: it ends with the
-    EpisodeResult of the episode the policy node drives to it.  The policy node re-publishes each /goal
-    it takes on /xcsf_policy/goal_accepted (`taken`): one it did not take (it was down) is an error at
-    once; one taken by a process that died before the episode started (bringup's log reports the
-    restart) can have no result: an error with that reason; any other without a result never ended."""
+    EpisodeResult of the episode the policy node drives to it, or, for an episode that never
+    started (no /arm/reset reply, the simulator not running), the policy node's EpisodeResult of
+    episode 0 (outcome aborted or preempted): an end with a clear error.  The policy node
+    re-publishes each /goal it takes on /xcsf_policy/goal_accepted (`taken`): one it did not take
+    (it was down) is an error at once; one taken by a process that died before the episode started
+    (bringup's log reports the restart) can have no result: an error with that reason; any other
+    without a result never ended."""
     while not stop.is_set():
         target = targets[rng.integers(len(targets))]
         n, n_taken = len(client.results), len(taken)
@@ -189,7 +192,11 @@ def goal_client(client, targets, rng, stop, tally, goal_timeout, bringup, taken)
                     found = r
                     break
             time.sleep(0.02)
-        if found is not None:
+        if found is not None and found.episode_id == 0:
+            # published by the policy node: the episode never started (the reason is in its log)
+            tally.end("error", f"/goal: its episode never started (the policy node's result: "
+                               f"{found.outcome})")
+        elif found is not None:
             tally.end("result", found.outcome)
         elif not was_taken:
             tally.end("error", "/goal: not taken by the policy node (down or frozen)")
@@ -371,6 +378,11 @@ def main() -> int:
 
     bag_report = check_bags(bag_dir)
     version_report = check_versions(versions, bag_dir / "logs" / "ceps_tuner.log")
+    policy_log = bag_dir / "logs" / "xcsf_policy.log"
+    unstarted = Counter()
+    if policy_log.exists():
+        text = policy_log.read_text(errors="replace")
+        unstarted.update(_short(m) for m in re.findall(r"without an episode: (.*?); published", text))
     kills = sum(f[0] == "kill" for f in faults)
     freezes = sum(f[0] == "freeze" for f in faults)
     figures = {
@@ -380,6 +392,7 @@ def main() -> int:
         "goals sent": tally.sent, "ended with a result": dict(tally.results),
         "ended with a clear error": dict(tally.errors), "never ended": tally.never,
         "never ended, which": tally.never_details[:20],
+        "/goals without an episode, why (policy node's log)": dict(unstarted),
         "still in flight": tally.in_flight,
         "bags": bag_report, "versions": version_report,
         "rss kB start": {k: v[1] for k, v in rss_start.items()},
