@@ -8,6 +8,14 @@ with batched in-process rollouts on the plant model (ceps_tuner.tuning); an impr
 checked by one real episode through the simulator, then saved atomically and published on
 /policy/parameters (a sparse update against the running version).  Nothing else touches the running
 policy, so a rejected candidate leaves it as it was.
+
+A changed arm (parameters drift.*, reach_cli.drift): every /arm/episode_result of the policy
+node is compared with the cost the tuner's model predicts for the same target and version;
+after drift.episodes mismatches in a row (beyond drift.tolerance) the tuner reads those
+episodes' bags, identifies the arm (arm_sim.identify), searches the output adapter on the
+identified model (reach_cli.adaptation), checks the candidate by real episodes to the
+mismatching targets and publishes it as a version like any other; the identified arm is then
+its model (saved beside the versions for a restart).
 """
 
 from __future__ import annotations
@@ -27,14 +35,14 @@ from rclpy.node import Node
 from std_msgs.msg import UInt32
 
 from adaptive_reach.action import Adapt
-from adaptive_reach.msg import PolicyParameters
+from adaptive_reach.msg import EpisodeResult, PolicyParameters
 from arm_sim import convert
 from arm_sim.reach_server import ReachServer, sleep_async
 from xcsf_policy.node import default_policy_path, latest_saved_policy
 from xcsf_policy.policy import PolicyFileError, XCSFPolicy
 
 from .cem import CEMSettings
-from .online import OnlineAdapter
+from .online import Candidate, OnlineAdapter
 from .tuning import METHODS, TUNE_PROFILES
 
 #: The online settings: tune's default profile (measured best, docs/tuning.md) with fewer
@@ -94,6 +102,7 @@ class CEPSTunerNode(Node):
                                      weighting=self.get_parameter("weighting").value,
                                      goal_weight=float(self.get_parameter("goal_weight").value))
         self.check_policy = policy.copy()
+        self._init_drift(policy)
         self.params_pub = self.create_publisher(PolicyParameters, "policy/parameters", convert.RELIABLE)
         self.create_subscription(UInt32, "policy/version", self.version_callback, convert.LATCHED)
         self.driver = ReachServer(self, policy.params, "ceps_check", start=lambda t: None,
@@ -113,12 +122,42 @@ class CEPSTunerNode(Node):
                                    goal_callback=self.adapt_goal_callback,
                                    cancel_callback=lambda _: CancelResponse.ACCEPT)
         self.create_timer(0.2, self.online_callback)
+        self.create_subscription(EpisodeResult, "arm/episode_result", self.drift_callback,
+                                 convert.RELIABLE)
         if self.resumed:
             self.create_timer(1.0, self.send_resumed_version)
         self.get_logger().info(f"ceps_tuner ready: {path} version {self.adapter.version}, online "
                                f"{self.get_parameter('online').value}")
 
     # ---- helpers ----
+    def _init_drift(self, policy) -> None:
+        """The changed-arm watch: its parameters, its monitor (the model: the policy's nominal
+        arm, or the arm recorded for the version resumed from) and its generator."""
+        from reach_cli.drift import DriftMonitor, DriftSettings, load_identified_arm
+        self.declare_parameter("drift.enabled", True, ParameterDescriptor(
+            description="adapt to a changed arm: episodes costing other than the model "
+                        "predicts -> identify the arm from their bags, adapt on the identified "
+                        "model, check, publish"))
+        convert.declare_dataclass_parameters(self, DriftSettings, prefix="drift.")
+        try:
+            settings = convert.dataclass_from_parameters(self, DriftSettings, prefix="drift.")
+        except ValueError as exc:
+            raise SystemExit(f"ceps_tuner: cannot start: {exc}") from None
+        self.drift = DriftMonitor(policy.params, settings)
+        self.drift_rng = np.random.default_rng([int(self.get_parameter("seed").value), 1])
+        #: one dict per adaptation to a changed arm (what the log says, for a test or a benchmark)
+        self.drift_events: list[dict] = []
+        try:
+            change = load_identified_arm(self.get_parameter("save_dir").value,
+                                         self.adapter.version)
+        except ValueError as exc:
+            self.get_logger().warning(f"the identified arm is not read: {exc}")
+            change = None
+        if change is not None:
+            self.drift.adopt(change)
+            self.get_logger().info(f"the arm of version {self.adapter.version}: "
+                                   f"{change.describe()}")
+
     def check_command(self, state: dict) -> np.ndarray:
         return self.check_policy.command(state["q"], state["qd"], state["target"])
 
@@ -158,6 +197,25 @@ class CEPSTunerNode(Node):
         if exc is not None:
             raise exc
         return out
+
+    def _publish_version(self, version: int, old_theta: np.ndarray, source: str) -> None:
+        """Publish the adapter's accepted version on /policy/parameters."""
+        msg = PolicyParameters()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.policy_version = version
+        base = self.adapter.update_base
+        if base is not None:       # the node runs the weights this version was tuned from
+            idx, values = self.adapter.sparse_update(old_theta)
+            msg.base_version = base
+            msg.sparse = True
+            msg.indices = idx.tolist()
+            msg.values = values.tolist()
+        else:                      # it runs another version: every weight
+            msg.base_version = self.policy_node_version or 0
+            msg.sparse = False
+            msg.theta = self.adapter.policy.get_param_vector().tolist()
+        msg.source = source
+        self.params_pub.publish(msg)
 
     async def _adapt(self, target, method, iterations, time_limit, goal_handle=None):
         """Propose -> check -> accept -> publish; returns a dict for the result."""
@@ -204,22 +262,8 @@ class CEPSTunerNode(Node):
             version, message = self.adapter.accept(cand, checked)
             out["message"] = message
             if version is not None:
-                msg = PolicyParameters()
-                msg.header.stamp = self.get_clock().now().to_msg()
-                msg.policy_version = version
-                base = self.adapter.update_base
-                if base is not None:       # the node runs the weights this version was tuned from
-                    idx, values = self.adapter.sparse_update(old_theta)
-                    msg.base_version = base
-                    msg.sparse = True
-                    msg.indices = idx.tolist()
-                    msg.values = values.tolist()
-                else:                      # it runs another version: every weight
-                    msg.base_version = self.policy_node_version or 0
-                    msg.sparse = False
-                    msg.theta = self.adapter.policy.get_param_vector().tolist()
-                msg.source = f"{method} target ({target[0]:.3f}, {target[1]:.3f})"
-                self.params_pub.publish(msg)
+                self._publish_version(version, old_theta,
+                                      f"{method} target ({target[0]:.3f}, {target[1]:.3f})")
                 out.update(accepted=True, version=version)
             self.get_logger().info(f"adapt ({target[0]:.3f}, {target[1]:.3f}): J {cand.cost_before:+.5f} -> "
                                    f"{cand.cost_after:+.5f} (checked {checked:+.5f}): {message}")
@@ -289,6 +333,141 @@ class CEPSTunerNode(Node):
             self.get_logger().error(f"online adaptation failed: {type(exc).__name__}: {exc}")
         finally:
             self.busy = False
+
+
+    # ---- a changed arm ----
+    def drift_callback(self, msg: EpisodeResult):
+        """Each episode's result against the model's prediction (reach_cli.drift.DriftMonitor)."""
+        if self.busy or not self.get_parameter("drift.enabled").value:
+            return
+        streak = self.drift.observe(self.adapter.policy, episode_id=msg.episode_id,
+                                    target=(msg.target.x, msg.target.y), cost=msg.cost,
+                                    reached=msg.reached, controller=msg.controller,
+                                    policy_version=msg.policy_version, outcome=msg.outcome,
+                                    bag_path=msg.bag_path)
+        if streak is None:
+            return
+        self.busy = True
+        self.executor.create_task(self._changed_arm(streak))
+
+    async def _check_episodes(self, theta: np.ndarray, targets: np.ndarray,
+                              attempts: int = 3) -> list:
+        """Real episodes of theta to each target through the simulator (EpisodeResult or None
+        each); an episode another controller's goal pre-empted is run again, up to attempts
+        times."""
+        from reach_cli.drift import WHOLE_OUTCOMES
+        self.check_policy = self.adapter.policy.copy()
+        self.check_policy.set_param_vector(theta)
+        out = []
+        for target in targets:
+            result = None
+            for _ in range(attempts):
+                start = time.monotonic()
+                while not self.driver.arm_idle() and time.monotonic() - start < 10.0:
+                    await sleep_async(self, 0.05)
+                result, _message = await self.driver.run_episode(
+                    np.asarray(target, dtype=float), self.check_command, "ceps_check")
+                if result is not None and result.outcome in WHOLE_OUTCOMES:
+                    break
+            out.append(result)
+        return out
+
+    async def _changed_arm(self, streak: list):
+        """Identify -> search on the identified model -> check by real episodes -> accept and
+        publish (reach_cli.drift)."""
+        from arm_sim.identify import NotIdentifiable
+        from reach_cli import drift
+        log = self.get_logger()
+        settings = self.drift.settings
+        save_dir = self.get_parameter("save_dir").value
+        t0 = time.monotonic()
+        excess = np.array([o.excess for o in streak])
+        event = {"episodes": [o.episode_id for o in streak], "excess": excess.tolist(),
+                 "identified": None, "accepted": False, "version": None, "candidates": [],
+                 "message": ""}
+        self.drift_events.append(event)
+        log.info(f"changed arm: {len(streak)} episodes in a row cost other than the model "
+                 f"predicts (real - predicted J {excess.min():+.5f} .. {excess.max():+.5f}, "
+                 f"tolerance {settings.tolerance:g}): identifying the arm from their bags")
+        self.busy = True
+        try:
+            policy = self.adapter.policy
+            check = drift.check_observations(streak, settings)
+            data = await self._in_thread(lambda: drift.episodes_of(streak))
+            phi_start = None
+            for attempt in range(settings.max_candidates):
+                def progress(r):
+                    log.info(f"changed arm: search iteration {r.iteration + 1}/"
+                             f"{settings.iterations}: best {r.best_cost:+.5f}, mean "
+                             f"{r.mean_cost:+.5f} ({r.episodes} virtual episodes, "
+                             f"{r.elapsed:.1f} s)")
+                cand = await self._in_thread(lambda: drift.propose(
+                    policy, self.drift, data, check, self.drift_rng, settings, phi_start,
+                    progress))
+                ident = cand.identification
+                event["identified"] = ident.change.to_dict()
+                log.info(f"changed arm: identified {ident.change.describe()} from "
+                         f"{ident.episodes} episodes (largest std error "
+                         f"{ident.std_error.max():.2g}); search from {cand.start}: model cost "
+                         f"{cand.model_cost:+.5f}, {cand.virtual_episodes} virtual episodes in "
+                         f"{cand.elapsed:.1f} s")
+                results = await self._check_episodes(cand.theta, cand.check_targets)
+                ran = [r is not None and r.outcome in drift.WHOLE_OUTCOMES for r in results]
+                whole = [r for r, w in zip(results, ran) if w]
+                costs = [r.cost if w else math.nan for r, w in zip(results, ran)]
+                reached = [bool(r is not None and r.reached) for r in results]
+                ok, why = drift.judge(cand, costs, reached, settings.min_success)
+                event["candidates"].append({
+                    "identified": ident.change.to_dict(), "start": cand.start,
+                    "predicted": cand.predicted_costs.tolist(), "real": costs,
+                    "before": cand.before_costs.tolist(), "accepted": ok, "why": why,
+                    "virtual_episodes": cand.virtual_episodes})
+                if ok:
+                    old_theta = policy.get_param_vector().copy()
+                    version, message = self.adapter.accept(
+                        Candidate(target=cand.check_targets, method="changed-arm",
+                                  theta=cand.theta, base_version=cand.base_version,
+                                  cost_before=cand.cost_before, cost_after=cand.predicted_cost,
+                                  iterations=len(cand.search), elapsed=cand.elapsed),
+                        float(np.mean(costs)))
+                    if version is not None:
+                        self._publish_version(version, old_theta,
+                                              f"changed arm ({ident.change.describe()})")
+                        self.drift.adopt(ident.change)
+                        drift.save_identified_arm(save_dir, version, ident.change, ident)
+                        event.update(accepted=True, version=version, message=message)
+                        log.info(f"changed arm: {why}; {message}, {time.monotonic() - t0:.1f} s "
+                                 f"after the mismatch was noticed")
+                        return
+                    why = message
+                log.info(f"changed arm: candidate {attempt + 1} rejected: {why}")
+                # The check episodes ran on the same arm: identify from them too, search again
+                # from the candidate.
+                try:
+                    data = data + await self._in_thread(lambda: drift.episodes_of(
+                        [_Recorded(r.episode_id, r.bag_path) for r in whole]))
+                except NotIdentifiable as exc:
+                    log.warning(f"changed arm: the check episodes are not used: {exc}")
+                phi_start = cand.phi
+            event["message"] = f"no candidate passed its check ({settings.max_candidates} tried)"
+            log.warning(f"changed arm: {event['message']}")
+        except NotIdentifiable as exc:
+            event["message"] = f"not identified: {exc}"
+            log.warning(f"changed arm: {event['message']}")
+        except Exception as exc:  # noqa: BLE001 - a failed adaptation must not stop the node
+            event["message"] = f"{type(exc).__name__}: {exc}"
+            log.error(f"changed arm: adaptation failed: {event['message']}")
+        finally:
+            event["elapsed"] = time.monotonic() - t0
+            self.drift.reset()
+            self.busy = False
+
+
+class _Recorded:
+    """An episode's id and bag (what reach_cli.drift.episodes_of reads)."""
+
+    def __init__(self, episode_id, bag_path):
+        self.episode_id, self.bag_path = int(episode_id), str(bag_path)
 
 
 #: Largest Adapt budget a goal may ask for: iterations, and seconds of tuning.

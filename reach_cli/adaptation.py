@@ -124,7 +124,11 @@ class Arm:
         phis = np.atleast_2d(phis)
         targets = np.asarray(targets, dtype=float).reshape(-1, 2)
         s, m = phis.shape[0], targets.shape[0]
-        res = rollout(self.params, adapter_policy(self.policy, phis, np.repeat(np.arange(s), m), self.theta),
+        # Each adapter as its theta (adapted_theta: the same commands as adapter_policy to rounding),
+        # through the policy's batched per-sample path, which matches each target's slice of the
+        # inputs once: twice as fast as adapter_policy's matching of every row at every step.
+        thetas = np.stack([adapted_theta(self.policy, phi, self.theta) for phi in phis])
+        res = rollout(self.params, self.policy.with_samples(thetas, np.repeat(np.arange(s), m)),
                       np.tile(targets, (s, 1)), record=record)
         self.episodes += s * m
         return res
