@@ -14,7 +14,8 @@ true parameters), and (unless --no-offline) the offline model-based adaptation w
 full budget (reach_cli.adaptation.adapt_model_based: all 50 L targets, 15 iterations of 50
 candidates), its wall time and L's J after it.
 
-    python benchmarks/bench_live_adaptation.py [--change payload=1] [--mode lockstep] [--no-offline]
+    python benchmarks/bench_live_adaptation.py [--change payload=1] [--mode lockstep]
+                                               [--no-offline] [--tuner drift.iterations=10]
 """
 
 import argparse
@@ -50,7 +51,8 @@ def main() -> int:
     ap.add_argument("--no-offline", action="store_true",
                     help="skip the offline full-budget adaptation baseline")
     ap.add_argument("--tuner", action="append", default=[], metavar="NAME=VALUE",
-                    help="a tuner parameter over its default, e.g. drift.iterations=10 (repeatable)")
+                    help="a tuner parameter over its default, e.g. drift.iterations=10 "
+                         "(repeatable)")
     args = ap.parse_args()
 
     from arm_sim import make_target_sets
@@ -90,7 +92,8 @@ def main() -> int:
     out = {}
     try:
         client = RosClient("bench_live_adaptation")
-        if not client.wait_for_simulator(60.0) or not wait_for_log(tuner, "ceps_tuner ready", 60, nodes):
+        up = client.wait_for_simulator(60.0) and wait_for_log(tuner, "ceps_tuner ready", 60, nodes)
+        if not up:
             print("the system did not come up")
             return 1
         change_cli = client.node.create_client(ChangeArm, "arm/change")
@@ -140,8 +143,8 @@ def main() -> int:
         versions = {r.policy_version for r in whole}
         out["live_success"] = float(np.mean([r.reached for r in whole]))
         out["live_J"] = float(np.mean([r.cost for r in whole]))
-        print(f"L with version {sorted(versions)} live: {100 * out['live_success']:.0f} % reached, "
-              f"J {out['live_J']:+.5f}", flush=True)
+        print(f"L with version {sorted(versions)} live: {100 * out['live_success']:.0f} % "
+              f"reached, J {out['live_J']:+.5f}", flush=True)
     finally:
         if client is not None:
             client.close()
@@ -174,8 +177,8 @@ def main() -> int:
                      f"{100 * ev['success']:.0f} %", f"{ev['J_mean']:+.5f}",
                      f"{wall:.1f} s, {full.virtual_episodes:,} virtual episodes; live / offline "
                      f"wall: {t_version / wall:.2f}"])
-    print(_common.table(rows, [f"{change.describe()} ({args.mode})", "L success", "L mean J",
-                               "time"]))
+    print(_common.table(rows, [f"{change.describe()} ({args.mode})", "L success",
+                               "L mean J", "time"]))
     return 0
 
 
