@@ -28,14 +28,22 @@ from arm_sim import ArmParams, rollout
 from arm_sim.task import random_workspace_targets
 
 
-def missed_targets(policy_file: str, k: int, seed: int) -> np.ndarray:
-    """The first k of 2,000 uniform workspace targets (seed) that the policy misses in-process."""
+def missed_targets(policy_file: str, k: int, seed: int, spacing: float = 0.1) -> np.ndarray:
+    """Up to k of 4,000 uniform workspace targets (seed) that the policy misses in-process, in draw
+    order, each at least `spacing` m from those picked before (so that one goal's adaptation does not
+    simply cover the next)."""
     from xcsf_policy.policy import XCSFPolicy
     p = ArmParams()
     pol = XCSFPolicy.load(policy_file)
-    targets = random_workspace_targets(p, 2000, np.random.default_rng(seed))
+    targets = random_workspace_targets(p, 4000, np.random.default_rng(seed))
     r = rollout(p, pol, targets)
-    return targets[np.flatnonzero(~r.reached)[:k]]
+    picked = []
+    for t in targets[~r.reached]:
+        if all(np.hypot(*(t - q)) >= spacing for q in picked):
+            picked.append(t)
+        if len(picked) == k:
+            break
+    return np.array(picked).reshape(-1, 2)
 
 
 def main() -> int:
@@ -51,7 +59,7 @@ def main() -> int:
     from xcsf_policy import DEFAULT_POLICY
     policy = args.policy or str(_common.ROOT / DEFAULT_POLICY)
     goals = missed_targets(policy, args.targets, args.seed)
-    print(f"{len(goals)} goals the policy misses in-process: {np.round(goals, 4).tolist()}")
+    print(f"{len(goals)} goals the policy misses in-process, 0.1 m apart at least: {np.round(goals, 4).tolist()}")
     scratch = Path(tempfile.mkdtemp(prefix="bench_online_"))
     bag_dir = scratch / "bags" / "live"
     cmd = [sys.executable, "-m", "reach_cli.main", "bringup", "--loopback", "--mode", args.mode,
