@@ -62,11 +62,13 @@ foreach(_target IN LISTS _built)
   endif()
 endforeach()
 
-# The Python packages (named after the nodes; the name adaptive_reach is the generated interfaces').
+# The Python packages (the cores named after the nodes, the ROS layer, the command line; the name
+# adaptive_reach is the generated interfaces'; setup.py lists the same packages).
 ament_python_install_package(arm_sim)
 ament_python_install_package(nops_planner)
 ament_python_install_package(xcsf_policy)
 ament_python_install_package(ceps_tuner)
+ament_python_install_package(reach_ros)
 ament_python_install_package(reach_cli)
 
 # Executables for `ros2 run adaptive_reach <node>`.

@@ -14,7 +14,7 @@ setup(
     description="Fast adaptive near-optimal reaching policies: NOPS, XCSF, CEPS for a 6-muscle arm",
     license="Apache-2.0",
     python_requires=">=3.10",
-    packages=["arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner", "reach_cli"],
+    packages=["arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner", "reach_ros", "reach_cli"],
     package_data={"arm_sim": ["data/*.json"]},
     # What CMakeLists.txt installs to share/adaptive_reach too (test/test_packaging.py compares them).
     data_files=[

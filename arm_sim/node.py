@@ -36,8 +36,9 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
 from adaptive_reach.srv import ChangeArm, ResetArm
+from reach_ros import convert
 
-from . import cdr, convert
+from . import cdr
 from .params import ArmParams
 from .perturbation import PlantChange, parse_change
 from .plant import elbow_position

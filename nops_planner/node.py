@@ -24,8 +24,9 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from arm_sim import ArmParams, PlantState, convert
+from arm_sim import ArmParams, PlantState
 from arm_sim.reach_server import ReachServer
+from reach_ros import convert
 
 from .nops import NOPSPlanner
 from .realtime import DeadlinePlanner

@@ -4,7 +4,7 @@ Simulator (realtime by default), NOPS planner, XCSF policy with the shipped poli
 mode; their logs go to <bag-dir>/logs (bag-dir: bags/live of the repository, or of ~/.local/share/
 adaptive_reach outside a checkout: reach_cli.common.data_root).  The process layout is what measured best for the mode
 (benchmarks/bench_ros_loop.py): in lockstep the simulator and the policy node share one process
-(arm_sim.compose, "arm_sim+xcsf_policy": 1.5-2x the steps/s of two processes), in realtime each node has
+(reach_ros.compose, "arm_sim+xcsf_policy": 1.5-2x the steps/s of two processes), in realtime each node has
 its own (fewer missed deadlines at 100 Hz, and a crash or stall of one node cannot take or hold the
 other).  --compose and --separate choose the layout whatever the mode.
 A node process that dies is restarted (reach_cli.processes.Supervisor: 0.5 s, doubling to 8 s, back to
@@ -50,7 +50,7 @@ def add_arguments(p) -> None:
                         "start (default: 10)")
     layout = p.add_mutually_exclusive_group()
     layout.add_argument("--compose", dest="compose", action="store_const", const=True, default=None,
-                        help="the simulator and the policy node in one process (arm_sim.compose; the "
+                        help="the simulator and the policy node in one process (reach_ros.compose; the "
                              "default in lockstep: 1.5-2x the steps/s, see the README)")
     layout.add_argument("--separate", dest="compose", action="store_const", const=False,
                         help="each node in its own process (the default in realtime)")

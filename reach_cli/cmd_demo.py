@@ -30,7 +30,7 @@ def run(args) -> int:
 
     from arm_sim import ArmParams, bags, make_target_sets
     from reach_cli.processes import NodeProcess, loopback_env
-    from reach_cli.ros_client import RosClient
+    from reach_ros.ros_client import RosClient
 
     p = ArmParams()
     sets = make_target_sets(p)

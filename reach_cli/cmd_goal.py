@@ -73,7 +73,7 @@ def run(args) -> int:
 
     from arm_sim import ArmParams
     from arm_sim.simulator import validate_target
-    from reach_cli.ros_client import RosClient, init_for_command
+    from reach_ros.ros_client import RosClient, init_for_command
 
     target, reason = validate_target(ArmParams(), (args.x, args.y))
     if target is None:

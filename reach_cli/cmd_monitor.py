@@ -14,7 +14,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import rclpy
 
-    from reach_cli.ros_client import RosClient, init_for_command
+    from reach_ros.ros_client import RosClient, init_for_command
 
     from reach_cli.checks import number
     number("--count", args.count, 0, integer=True, meaning="0: until Ctrl-C")
@@ -40,7 +40,7 @@ def run(args) -> int:
             if not client.spinning:
                 print(f"monitor: stopped listening ({client.spin_error or 'the ROS context ended'})")
                 return 1
-    except KeyboardInterrupt:          # Ctrl-C, and SIGTERM (ros_client.Terminated)
+    except KeyboardInterrupt:          # Ctrl-C, and SIGTERM (reach_ros.ros_client.Terminated)
         return 0
     finally:
         client.close()

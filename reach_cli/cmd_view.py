@@ -56,7 +56,7 @@ class ViewerNode:
 
         from adaptive_reach.action import Adapt
         from adaptive_reach.msg import ArmState, EpisodeResult, PolicyParameters
-        from arm_sim import convert
+        from reach_ros import convert
 
         self.server = server
         self.node = rclpy.create_node(name)
@@ -184,7 +184,7 @@ def run(args) -> int:
 def _run_bags(args) -> int:
     import signal
 
-    from reach_cli.ros_client import Terminated
+    from reach_ros.ros_client import Terminated
 
     def on_term(signum, frame):
         raise Terminated()
@@ -214,8 +214,8 @@ def _run_bags(args) -> int:
 def _run_live(args) -> int:
     import rclpy
 
-    from arm_sim.convert import make_executor
-    from reach_cli.ros_client import init_for_command
+    from reach_ros.convert import make_executor
+    from reach_ros.ros_client import init_for_command
 
     init_for_command()
     server = node = executor = None
@@ -231,7 +231,7 @@ def _run_live(args) -> int:
             if args.count and node.results >= args.count:
                 return 0
         return 0
-    except KeyboardInterrupt:          # Ctrl-C, and SIGTERM (ros_client.Terminated)
+    except KeyboardInterrupt:          # Ctrl-C, and SIGTERM (reach_ros.ros_client.Terminated)
         return 0
     finally:
         if executor is not None:

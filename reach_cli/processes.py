@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from arm_sim.compose import NODE_CLASSES
+from reach_ros.compose import NODE_CLASSES
 
 ROOT = Path(__file__).resolve().parent.parent
 NODES = tuple(NODE_CLASSES)      # arm_sim, nops_planner, xcsf_policy, ceps_tuner
@@ -65,17 +65,17 @@ def node_command(name: str, params: Optional[dict] = None) -> list[str]:
 
 
 def compose_command(params_by_node: dict) -> list[str]:
-    """The command line running several nodes in one process (arm_sim.compose), each with its own
+    """The command line running several nodes in one process (reach_ros.compose), each with its own
     parameter overrides (node name -> params; ROS's NODE:NAME:=VALUE prefix)."""
     for name in params_by_node:
         _check_node(name)
     prefixed = {f"{n}:{k}": v for n, p in params_by_node.items() for k, v in (p or {}).items()}
-    return _program("compose", "arm_sim.compose") + list(params_by_node) + _ros_args(prefixed)
+    return _program("compose", "reach_ros.compose") + list(params_by_node) + _ros_args(prefixed)
 
 
 class NodeProcess:
     """One node as a child process; its output goes to a log file.  With composed (node name ->
-    params), those nodes share the one process (arm_sim.compose) and name is the log's name."""
+    params), those nodes share the one process (reach_ros.compose) and name is the log's name."""
 
     def __init__(self, name: str, params: Optional[dict] = None, env: Optional[dict] = None,
                  log_dir: Optional[Path] = None, composed: Optional[dict] = None,

@@ -23,7 +23,8 @@ DEPENDENCY_OF = {
     "rosbags": "python3-rosbags-pip", "mcap": "python3-mcap-pip",
     "foxglove": "python3-foxglove-sdk-pip",
 }
-PACKAGES = ("arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner", "reach_cli", "launch")
+PACKAGES = ("arm_sim", "nops_planner", "xcsf_policy", "ceps_tuner", "reach_ros", "reach_cli",
+            "launch")
 
 
 def _imported_modules() -> set:
@@ -95,6 +96,19 @@ def test_setup_py_installs_to_share_what_cmake_installs():
     for dest in ("msg", "srv", "action"):
         for f in data[f"share/adaptive_reach/{dest}"]:
             assert f'"{f}"' in cmake, f
+
+
+def test_setup_py_and_cmake_install_the_same_python_packages():
+    """pip (setup.py) and colcon (ament_python_install_package) install the same packages, and
+    every top-level folder with an __init__.py is one of them (a new package is not forgotten)."""
+    cmake = (ROOT / "CMakeLists.txt").read_text()
+    in_cmake = re.findall(r"ament_python_install_package\((\w+)\)", cmake)
+    in_setup = _setup_kwargs()["packages"]
+    assert sorted(in_cmake) == sorted(in_setup)
+    on_disk = sorted(d.name for d in ROOT.iterdir()
+                     if (d / "__init__.py").is_file() and d.name not in ("test", "build"))
+    assert on_disk == sorted(in_setup)
+    assert "reach_ros" in in_setup
 
 
 def test_the_default_policy_is_found_from_another_working_directory(tmp_path, monkeypatch):

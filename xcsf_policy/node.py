@@ -30,8 +30,8 @@ from std_msgs.msg import UInt32
 
 from adaptive_reach.msg import PolicyParameters
 from adaptive_reach.srv import SavePolicy
-from arm_sim import convert
 from arm_sim.reach_server import ReachServer
+from reach_ros import convert
 
 from . import default_policy_file
 from .policy import PolicyFileError, XCSFPolicy
