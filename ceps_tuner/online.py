@@ -10,7 +10,7 @@ never leaves a half-written policy and a rejected update leaves the running poli
 Versions: the policy node is their authority.  The adapter learns the running version from it
 (observe_running_version, from /policy/version) and numbers a new version past the running one, its
 own and every version saved in save_dir (so later runs continue the numbering and never replace a
-saved file), within the node's bounds (xcsf_policy.node.check_update_bounds).  While its weights are
+saved file), within the node's bounds (xcsf_policy.runtime.check_update_bounds).  While its weights are
 those of the running version, an update is sparse against it; otherwise (the node runs a version the
 adapter did not make) the update carries every weight.  A restarted tuner (the node's resume parameter)
 starts from the latest saved version and sends it (every weight) to a policy node running an older one,
@@ -26,6 +26,9 @@ from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
+
+from xcsf_policy.files import highest_saved_version
+from xcsf_policy.runtime import MAX_ABS_WEIGHT, MAX_VERSION_JUMP, check_update_bounds
 
 from .cem import CEMSettings
 from .tuning import METHODS, WEIGHTINGS, PolicyEvaluator, tune
@@ -92,7 +95,6 @@ class OnlineAdapter:
     def next_version(self) -> int:
         """The version a newly accepted candidate gets: past the running, the adapter's own and every
         saved version, within the policy node's jump bound."""
-        from xcsf_policy.node import MAX_VERSION_JUMP, highest_saved_version
         running = self.node_version if self.node_version is not None else self.policy.version
         v = max(self.policy.version, running, highest_saved_version(self.save_dir)) + 1
         return min(v, running + MAX_VERSION_JUMP)
@@ -137,7 +139,6 @@ class OnlineAdapter:
         if not np.isfinite(checked_cost) or checked_cost >= cand.cost_before:
             self.rejected.append({"target": cand.target.tolist(), "reason": "check episode"})
             return None, f"the check episode did not improve ({checked_cost:+.5f} >= {cand.cost_before:+.5f})"
-        from xcsf_policy.node import MAX_ABS_WEIGHT, check_update_bounds
         with self.lock:
             if self.version != cand.base_version:
                 return None, f"the policy moved on (version {self.version}, candidate from {cand.base_version})"

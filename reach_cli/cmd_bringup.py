@@ -72,7 +72,7 @@ def start_system(mode: str, policy: str, bag_dir: str, tuner: bool = True, env=N
     xcsf_policy share one process ("arm_sim+xcsf_policy"), else each node has its own; None: the
     mode's default (default_compose)."""
     from reach_cli.processes import NodeProcess
-    from xcsf_policy.node import highest_saved_version
+    from xcsf_policy.files import highest_saved_version
     policy = str(Path(policy).resolve())
     bag_dir = str(Path(bag_dir).resolve())
     log_dir = log_dir or Path(bag_dir) / "logs"

@@ -19,7 +19,6 @@ suffix rather than replacing another policy of that version.
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
@@ -33,81 +32,12 @@ from adaptive_reach.srv import SavePolicy
 from arm_sim.reach_server import ReachServer
 from reach_ros import convert
 
-from . import default_policy_file
+# The update bounds (runtime) and the policy files' helpers (files) are the core's; their names
+# stay importable from here.
+from .files import default_policy_path, highest_saved_version, latest_saved_policy  # noqa: F401
 from .policy import PolicyFileError, XCSFPolicy
-from .runtime import PolicyRuntime
-
-
-#: Largest |weight| an update may carry (the shipped policies' largest is ~21).
-MAX_ABS_WEIGHT = 1e4
-#: Largest step from the running version an update may take.
-MAX_VERSION_JUMP = 1_000_000
-
-
-def check_update_bounds(version: int, running: int, theta=None, values=None) -> str:
-    """Why an update of this version and these weights is refused against the running version ("" if
-    it is not): the bounds every node applies (the tuner checks them before publishing)."""
-    if version <= running:
-        return f"version {version} is not newer than the running {running}"
-    if version - running > MAX_VERSION_JUMP:
-        return (f"version {version} jumps {version - running} past the running {running} "
-                f"(at most {MAX_VERSION_JUMP})")
-    for name, w in (("theta", theta), ("values", values)):
-        if w is None or np.size(w) == 0:
-            continue
-        w = np.asarray(w, dtype=float)
-        if not np.all(np.isfinite(w)):
-            return f"{name} holds NaN or inf"
-        big = float(np.max(np.abs(w)))
-        if big > MAX_ABS_WEIGHT:
-            return f"{name} holds a weight of magnitude {big:.3g} (at most {MAX_ABS_WEIGHT:g})"
-    return ""
-
-
-def highest_saved_version(folder) -> int:
-    """The highest N of the policy_vNNNN*.npz files in folder (0 if none)."""
-    import re
-    best = 0
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return 0
-    for name in names:
-        m = re.fullmatch(r"policy_v(\d+)(?:-\d+)?\.npz", name)
-        if m:
-            best = max(best, int(m.group(1)))
-    return best
-
-
-def latest_saved_policy(folder, min_version: int = 0, like: "XCSFPolicy | None" = None):
-    """(the policy of the highest version >= min_version among folder's policy_vNNNN*.npz files that
-    loads, and matches like's parameter count if given; its path), or (None, None).  A file that does
-    not load is passed over for the next lower version (a restart then runs the newest intact one)."""
-    import re
-    found = []
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return None, None
-    for name in names:
-        m = re.fullmatch(r"policy_v(\d+)(?:-(\d+))?\.npz", name)
-        if m and int(m.group(1)) >= min_version:
-            found.append((int(m.group(1)), int(m.group(2) or 1), name))
-    for _, _, name in sorted(found, reverse=True):
-        path = Path(folder) / name
-        try:
-            policy = XCSFPolicy.load(path)
-        except PolicyFileError:
-            continue
-        if like is None or policy.n_params == like.n_params:
-            return policy, path
-    return None, None
-
-
-def default_policy_path() -> str:
-    """The policy_file parameter's default: DEFAULT_POLICY from the repository or the working
-    directory, else from the package's share folder (xcsf_policy.default_policy_file)."""
-    return default_policy_file()
+from .runtime import (MAX_ABS_WEIGHT, MAX_VERSION_JUMP, PolicyRuntime,  # noqa: F401
+                      check_update_bounds)
 
 
 class XCSFPolicyNode(Node):

@@ -1,4 +1,5 @@
-"""The running policy of the policy node: parameter updates staged, then applied between steps.
+"""The running policy of the policy node: parameter updates staged, then applied between steps,
+and the bounds an update must keep (check_update_bounds: the policy node and the tuner apply them).
 
 No ROS here.  stage() validates an update (full theta, or a sparse (indices, values) update against the
 version it was computed from); apply_pending() swaps it in at once (one set_param_vector call between two
@@ -13,6 +14,31 @@ from typing import Optional
 import numpy as np
 
 from .policy import XCSFPolicy
+
+#: Largest |weight| an update may carry (the shipped policies' largest is ~21).
+MAX_ABS_WEIGHT = 1e4
+#: Largest step from the running version an update may take.
+MAX_VERSION_JUMP = 1_000_000
+
+
+def check_update_bounds(version: int, running: int, theta=None, values=None) -> str:
+    """Why an update of this version and these weights is refused against the running version ("" if
+    it is not): the bounds every node applies (the tuner checks them before publishing)."""
+    if version <= running:
+        return f"version {version} is not newer than the running {running}"
+    if version - running > MAX_VERSION_JUMP:
+        return (f"version {version} jumps {version - running} past the running {running} "
+                f"(at most {MAX_VERSION_JUMP})")
+    for name, w in (("theta", theta), ("values", values)):
+        if w is None or np.size(w) == 0:
+            continue
+        w = np.asarray(w, dtype=float)
+        if not np.all(np.isfinite(w)):
+            return f"{name} holds NaN or inf"
+        big = float(np.max(np.abs(w)))
+        if big > MAX_ABS_WEIGHT:
+            return f"{name} holds a weight of magnitude {big:.3g} (at most {MAX_ABS_WEIGHT:g})"
+    return ""
 
 
 class PolicyRuntime:
