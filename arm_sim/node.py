@@ -9,7 +9,7 @@ the start).  Nobody else is told: policy, planner and tuner see only the states 
 Modes: realtime (a timer steps the plant at control_rate holding the latest command) and lockstep (each
 accepted command advances one control period and the new state is published: deterministic closed loops).
 Recording: every episode to its own bag (arm_sim.recorder.RecorderProcess, a child process, unless
-record_process is false: arm_sim.simulator.BagRecorder's thread, or record_background is false:
+record_process is false: arm_sim.recorder.BagRecorder's thread, or record_background is false:
 inline); an episode's EpisodeResult is published after its last ArmState and once
 its bag is closed and complete, so a reader of result.bag_path sees the whole episode.
 Plant parameters are declared read-only with the prefix ``plant.``.

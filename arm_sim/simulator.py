@@ -3,19 +3,15 @@
 No ROS here: the node converts messages to the numpy values these methods take and back.  An episode
 starts at reset(target); every accepted command advances one control period (params.dt_control); the
 episode ends on the first entry into the goal set, at T_max, or when another reset pre-empts it.  Each
-episode is recorded to its own bag folder (arm_sim.bags) when a bag directory is set, by a BagRecorder:
-on a thread of its own by default, so serialising, flushing and closing bags stay off the control loop,
-or (recorder_process, the node's default) by arm_sim.recorder.RecorderProcess in a child process.
+episode is recorded to its own bag folder (arm_sim.bags) when a bag directory is set, by an
+arm_sim.recorder.BagRecorder: on a thread of its own by default, so serialising, flushing and closing
+bags stay off the control loop, or (recorder_process, the node's default) by
+arm_sim.recorder.RecorderProcess in a child process.  (BagRecorder stays importable from here.)
 """
 
 from __future__ import annotations
 
-import atexit
 import math
-import queue
-import sys
-import tempfile
-import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -28,14 +24,7 @@ from . import bags, cdr
 from .params import ArmParams
 from .perturbation import PlantChange
 from .plant import PlantState, control_step, hand_kinematics_single, inverse_kinematics, reachable
-
-#: The GIL switch interval (s) a background recorder sets if lower than the current one: a thread waiting
-#: for the GIL gets it from a busy one only after this long.  CPython's default 5 ms let the writer delay
-#: a control step by 5 ms while it opens or closes a bag; 0.2 ms let the writer interrupt the step
-#: itself (apply +70 % at 100 Hz); 0.5-1 ms matched no recording (benchmarks/bench_recording.py).
-#: Process-wide; 0 leaves it alone.
-SWITCH_INTERVAL = 5e-4
-_warmed_up = threading.Event()     # the recorder's first-use costs have been paid in this process
+from .recorder import BagRecorder, RecorderProcess
 
 
 @dataclass
@@ -99,192 +88,6 @@ def validate_target(p: ArmParams, xy) -> tuple[Optional[np.ndarray], str]:
     return arr, ""
 
 
-
-class BagRecorder:
-    """Writes a Simulator's episode bags, in order, on a thread of its own (background=True) or inline.
-
-    Why a thread: writing a chunk costs ~0.1-0.2 ms (zstd), an fsync 0.5-10 ms, opening a bag ~2 ms and
-    closing it ~1 ms (index, footer, metadata.yaml: bags.yaml_block; ruamel took 12-50 ms): on the
-    control loop that is jitter a 100 Hz loop cannot afford.  The hot path only puts small records
-    (stamps and copies of the arrays; the ArmState's CDR too when the caller encoded it to publish it:
-    Simulator.encode_states) on a SimpleQueue; the thread encodes the rest (arm_sim.cdr, a few us a
-    step), writes (bags._write_mcap_message), flushes and closes.
-    Flushing: every flush_every messages (~7 steps) and, once the queue runs dry, flush_period s after
-    the first unflushed message at the latest, so a killed process loses little (60-message chunks
-    would make bags ~20 % smaller but lose 3x more at a kill).
-    Chunks go to the OS without fsync (that survives a kill of the process); one fsync per bag once it
-    is closed.  An episode's Future resolves when its bag is closed, complete and readable, before that
-    fsync, so an EpisodeResult waits ~1 ms for its bag, not for the disk.
-    Errors (a full disk, ...) never reach the caller: they are counted in `errors`, the last kept in
-    `error` and passed to on_error(message); that episode's recording stops, the next one starts anew.
-    The thread shares the GIL with the control loop, so it lowers the switch interval (SWITCH_INTERVAL:
-    the loop then waits about that long for the GIL while the writer is busy, if the OS keeps the
-    writer on a CPU) and first writes a scratch bag (the first use of rosbags costs ~0.2-0.4 s:
-    typestore, generated serialisers, imports) rather than in the first episode.
-    """
-
-    def __init__(self, params: ArmParams, background: bool = True, flush_every: int = 20,
-                 flush_period: float = 0.05, fsync: bool = False,
-                 on_error: Optional[Callable[[str], None]] = None):
-        self.params = params
-        self.flush_every = flush_every
-        self.flush_period = flush_period
-        self.fsync = fsync
-        self.on_error = on_error
-        self.error = ""
-        self.errors = 0
-        self._writer: Optional[bags.EpisodeBagWriter] = None
-        self._closed_unsynced: Optional[bags.EpisodeBagWriter] = None   # finished, fsync to come
-        self._path = None             # the bag being written (for error messages)
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = None
-        if background:
-            if 0 < SWITCH_INTERVAL < sys.getswitchinterval():
-                sys.setswitchinterval(SWITCH_INTERVAL)
-            self._thread = threading.Thread(target=self._run, name="bag-recorder", daemon=True)
-            self._thread.start()
-            atexit.register(self.close)   # a forgotten close() still writes out the queue at exit
-
-    @property
-    def background(self) -> bool:
-        return self._thread is not None
-
-    # ---- the hot path's side: records only ----
-    def open(self, path: Path, info: dict, t_ns: int) -> None:
-        self._put(("open", path, info, t_ns))
-
-    def state(self, t_ns: int, step: int, q, qd, a, hand, hand_velocity, goal: bool,
-              data: Optional[bytes] = None) -> None:
-        """One state; the arrays must not change afterwards (pass copies).  data: its ArmState CDR if
-        already encoded (bags.EpisodeBagWriter.state)."""
-        self._put(("state", t_ns, step, q, qd, a, hand, hand_velocity, goal, data))
-
-    def command(self, t_ns: int, step: int, u, controller: str, policy_version: int) -> None:
-        self._put(("command", t_ns, step, u, controller, policy_version))
-
-    def finish(self, t_ns: int, summary: bags.EpisodeSummary) -> Future:
-        """Record the result and close the bag; the Future resolves with summary once it is closed
-        (also when the recording failed: see `error`)."""
-        fut = Future()
-        self._put(("finish", t_ns, summary, fut))
-        return fut
-
-    def drain(self, timeout: Optional[float] = None) -> bool:
-        """Wait until every record put so far is written; False on timeout."""
-        done = threading.Event()
-        self._put(("mark", done))
-        return done.wait(timeout)
-
-    def close(self) -> None:
-        """Write out the queue, close a bag left open and stop the thread (later records: inline)."""
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join()
-            self._thread = None
-            atexit.unregister(self.close)
-        self._guard(self._close_writer)
-
-    def _put(self, rec: tuple) -> None:
-        if self._thread is not None:
-            self._queue.put(rec)
-        else:
-            self._handle(rec)
-
-    # ---- the writer's side ----
-    def _run(self) -> None:
-        self._warm_up()
-        due = None          # when the pending chunk must be flushed, if nothing else comes first
-        while True:
-            w = self._writer
-            if w is None or not w.pending:
-                due = None
-            elif due is None:
-                due = time.monotonic() + self.flush_period
-            try:
-                rec = self._queue.get(timeout=None if due is None else max(0.0, due - time.monotonic()))
-            except queue.Empty:
-                self._guard(w.flush)
-                continue
-            if rec is None:
-                return
-            self._handle(rec)
-
-    def _warm_up(self) -> None:
-        """Write and close a scratch bag once per process (see the class docstring)."""
-        if _warmed_up.is_set():
-            return
-        z2, z6 = np.zeros(2), np.zeros(6)
-        try:
-            with tempfile.TemporaryDirectory(prefix="arm_sim_warm_up_") as d:
-                w = bags.EpisodeBagWriter(Path(d) / "bag", self.params, {"target": [0.0, 0.0]}, fsync=False)
-                w.info(0)
-                w.state(0, 0, z2, z2, z6, z2, z2, False)
-                w.state(0, 1, z2, z2, z6, z2, z2, False, data=cdr.encode_arm_state(
-                    0, z2, z2, z6, z2, z2, z2, 0, 1, False))
-                w.command(0, 0, z6, "")
-                w.result(0, bags.EpisodeSummary(z2, 0.0, 0.0, 0.0, False, 0, 0.0))
-                w.close()
-        except Exception:  # noqa: BLE001 - only an optimisation: real bags report their own errors
-            pass
-        _warmed_up.set()
-
-    def _handle(self, rec: tuple) -> None:
-        kind = rec[0]
-        if kind == "mark":
-            rec[1].set()
-            return
-        if kind == "open":
-            self._guard(self._close_writer)      # a bag left open (never finished): close it
-            self._guard(self._open, *rec[1:])
-        elif self._writer is not None:
-            self._guard(getattr(self, "_" + kind), *rec[1:])
-        if kind == "finish":
-            rec[3].set_result(rec[2])            # complete and readable: the EpisodeResult may go out
-            w, self._closed_unsynced = self._closed_unsynced, None
-            if w is not None:
-                self._guard(w.sync)              # durable (fsync: 0.5-10 ms, off the result's path)
-
-    def _guard(self, fn, *args) -> None:
-        """fn(*args); an error stops this episode's recording instead of propagating."""
-        try:
-            fn(*args)
-        except Exception as exc:  # noqa: BLE001 - any failure of the disk or the writer is reported
-            w, self._writer = self._writer, None
-            self.errors += 1
-            self.error = f"recording {self._path} failed: {type(exc).__name__}: {exc}"
-            try:
-                if w is not None:
-                    w.close()                    # what was written stays readable
-                if self.on_error is not None:
-                    self.on_error(self.error)
-            except Exception:  # noqa: BLE001 - best effort: the error above is the one to report
-                pass
-
-    def _open(self, path: Path, info: dict, t_ns: int) -> None:
-        self._path = path
-        self._writer = bags.EpisodeBagWriter(path, self.params, info, flush_every=self.flush_every,
-                                             fsync=self.fsync)
-        self._writer.info(t_ns)
-
-    def _state(self, t_ns, step, q, qd, a, hand, hv, goal, data) -> None:
-        self._writer.state(t_ns, step, q, qd, a, hand, hv, goal, data=data)
-
-    def _command(self, t_ns, step, u, controller, policy_version) -> None:
-        self._writer.command(t_ns, step, u, controller, policy_version)
-
-    def _finish(self, t_ns, summary, fut) -> None:
-        self._writer.result(t_ns, summary)
-        w, self._writer = self._writer, None
-        w.close()
-        self._closed_unsynced = w
-
-    def _close_writer(self) -> None:
-        w = self._writer
-        if w is not None:
-            w.close(sync=True)
-            self._writer = None
-
-
 class Simulator:
     """One simulated arm with episode bookkeeping and recording.
 
@@ -336,7 +139,6 @@ class Simulator:
         self.last_refusal = ""
         self.recorder = None
         if self.bag_dir is not None and background and recorder_process:
-            from .recorder import RecorderProcess
             self.recorder = RecorderProcess(params, fsync=fsync, on_error=on_error)
         elif self.bag_dir is not None:
             self.recorder = BagRecorder(params, background=background, fsync=fsync, on_error=on_error)

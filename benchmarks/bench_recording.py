@@ -31,7 +31,7 @@ import _common
 import numpy as np
 
 from arm_sim import ArmParams
-from arm_sim import simulator
+from arm_sim import recorder
 from arm_sim.simulator import Simulator
 
 MODES = {   # name: (Simulator keyword arguments or None: no recording, messages per chunk)
@@ -101,17 +101,17 @@ def main():
     ap.add_argument("--back-to-back", action="store_true",
                     help="reset at once after end_episode (do not wait for the bag's close)")
     ap.add_argument("--pin", action="store_true", help="pin the process (and its writer thread) to one CPU")
-    ap.add_argument("--switch-interval-ms", type=float, default=simulator.SWITCH_INTERVAL * 1e3,
-                    help="the GIL switch interval the background recorder sets (arm_sim.simulator."
+    ap.add_argument("--switch-interval-ms", type=float, default=recorder.SWITCH_INTERVAL * 1e3,
+                    help="the GIL switch interval the background recorder sets (arm_sim.recorder."
                          "SWITCH_INTERVAL; 0: Python's default, 5 ms)")
     ap.add_argument("--keep", default="", help="write the bags here (default: a temporary folder, removed)")
     args = ap.parse_args()
-    simulator.SWITCH_INTERVAL = args.switch_interval_ms * 1e-3
+    recorder.SWITCH_INTERVAL = args.switch_interval_ms * 1e-3
     pin = _common.pin_one_core() if args.pin else f"not pinned ({len(os.sched_getaffinity(0))} CPUs)"
     print(f"bench_recording: {pin}, {args.episodes} episodes x {args.steps} steps paced at "
           f"{args.period_ms:g} ms{', back to back' if args.back_to_back else ''}, "
           f"Python {sys.version.split()[0]}, GIL switch interval with the "
-          f"background recorder {min(simulator.SWITCH_INTERVAL or 1, sys.getswitchinterval()) * 1e3:g} ms, "
+          f"background recorder {min(recorder.SWITCH_INTERVAL or 1, sys.getswitchinterval()) * 1e3:g} ms, "
           f"load average {os.getloadavg()[0]:.2f}")
     p = ArmParams()
     if args.steps >= p.max_steps:

@@ -1,4 +1,4 @@
-"""The simulator's recording (arm_sim.simulator.BagRecorder), no ROS: background and inline give the same
+"""The simulator's recording (arm_sim.recorder.BagRecorder), no ROS: background and inline give the same
 bags, a bag is complete when its episode's close Future resolves, close() drains, writer errors stay
 out of the control loop."""
 
