@@ -24,7 +24,6 @@ through ROS.  The identified model never sees the true parameters.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -207,13 +206,15 @@ def adapt_model_based(policy, real: RealArm, targets: np.ndarray, rng: np.random
                       iterations: int = 20, identify_episodes: int = 10, confirm_episodes: int = 10,
                       max_candidates: int = 3, min_success: float = 0.95, budget: int = 50,
                       base: Optional[ArmParams] = None, progress: Optional[Callable] = None,
-                      cem: CEMSettings = ADAPT_CEM) -> AdaptationResult:
+                      cem: CEMSettings = ADAPT_CEM,
+                      search_targets: Optional[np.ndarray] = None) -> AdaptationResult:
     """Identify the arm from identify_episodes real episodes of the current policy (the first targets),
     search the adapter on the identified model, and accept the best candidate once confirm_episodes real
     episodes (the same targets) reach at least min_success of them and cost less than the current
     policy's did there.  A candidate the real arm rejects adds its episodes to the identification data
     and the search starts again from it; at most max_candidates, and never more than budget real
-    episodes in all."""
+    episodes in all.  search_targets: the targets the search scores candidates on (default: targets;
+    spread_targets(L, 10) costs a fifth of L's virtual episodes for L's J within 1-2 % of it)."""
     t0 = time.perf_counter()
     base = base or policy.params
     targets = np.asarray(targets, dtype=float).reshape(-1, 2)
@@ -238,7 +239,8 @@ def adapt_model_based(policy, real: RealArm, targets: np.ndarray, rng: np.random
         result.identification = ident
         model = Arm(policy, ident.params(base))
         phi_start = model_based_start(policy, base, ident.change) if phi_start is None else phi_start
-        phi, cost, records = search(model, targets, rng, iterations, phi0=phi_start, cem=cem,
+        phi, cost, records = search(model, targets if search_targets is None else search_targets,
+                                     rng, iterations, phi0=phi_start, cem=cem,
                                      progress=progress)
         virtual += model.episodes
         result.search.extend(records)
@@ -283,6 +285,14 @@ def adapt_model_free(policy, real: RealArm, targets: np.ndarray, rng: np.random.
                             f"stopped after {iterations} iterations at cost {cost:.5f} (> {stop_cost:.5f})")
 
 
+def spread_targets(targets: np.ndarray, n: int) -> np.ndarray:
+    """n of targets spread over them (every len/n-th), all of them if n is 0 or >= their number."""
+    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+    if n <= 0 or n >= len(targets):
+        return targets
+    return targets[np.linspace(0, len(targets) - 1, int(n)).round().astype(int)]
+
+
 def evaluate_theta_on(policy, params: ArmParams, theta: np.ndarray, targets: np.ndarray) -> dict:
     """Success, mean J and duration of theta on targets, on the arm params (one batched rollout)."""
     res = rollout(params, policy.with_samples(np.asarray(theta, dtype=float)[None, :],
@@ -290,6 +300,98 @@ def evaluate_theta_on(policy, params: ArmParams, theta: np.ndarray, targets: np.
     return {"success": float(res.reached.mean()), "J_mean": float(res.J.mean()),
             "J_std": float(res.J.std()), "duration_mean": float(res.duration.mean()),
             "J": res.J.tolist(), "reached": res.reached.tolist()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# One change, everything `adaptive-reach adapt` reports
+# ---------------------------------------------------------------------------------------------------
+def result_dict(r: AdaptationResult) -> dict:
+    """An AdaptationResult as JSON data (without theta)."""
+    return {"accepted": r.accepted, "real_episodes": r.real_episodes,
+            "virtual_episodes": r.virtual_episodes, "wall_s": r.wall_s, "reason": r.reason,
+            "confirmations": r.confirmations, "phi": np.asarray(r.phi).tolist(),
+            "identification": r.identification.to_dict() if r.identification is not None else None,
+            "search": [{"iteration": s.iteration, "best_cost": s.best_cost, "mean_cost": s.mean_cost,
+                        "episodes": s.episodes, "elapsed": s.elapsed} for s in r.search]}
+
+
+def _fmt(d: dict) -> str:
+    return f"{100 * d['success']:.0f} % reached, J {d['J_mean']:+.5f}"
+
+
+def adapt_to_change(policy, change: PlantChange, seed: int = 0, iterations: int = 15,
+                    model_free_iterations: int = 15, identify_episodes: int = 10, budget: int = 50,
+                    samples: int = ADAPT_CEM.n_samples, search_targets: int = 0, nops: bool = True,
+                    nops_jobs: int = 1, log: Optional[Callable[[str], None]] = print,
+                    show_iterations: bool = True) -> tuple[dict, AdaptationResult]:
+    """The policy adapted to change, model-based against model-free, on L: (the figures of
+    `adaptive-reach adapt --json`, the model-based result).
+
+    L's success and J before the change, after it, after model-based adaptation and after the
+    model-free baseline (the same search on real episodes, stopping once it matches the
+    model-based search cost; skipped when model_free_iterations is 0); NOPS on the changed arm,
+    planned with its true parameters (nops).  search_targets: the search's targets, spread over L
+    (0: all of L).  log: where progress goes (None: nowhere)."""
+    import dataclasses
+    from arm_sim import make_target_sets
+    say = log or (lambda text: None)
+    cem = dataclasses.replace(ADAPT_CEM, n_samples=int(samples))
+    base = policy.params
+    true = change.apply(base)
+    L = make_target_sets(base)["L"]
+    search_set = spread_targets(L, int(search_targets))
+    theta0 = policy.get_param_vector().copy()
+    t_start = time.perf_counter()
+    out = {"change": change.to_dict(), "change_text": change.describe(), "targets": "L",
+           "seed": seed, "search_targets": len(search_set)}
+    out["before"] = evaluate_theta_on(policy, base, theta0, L)
+    out["after_change"] = evaluate_theta_on(policy, true, theta0, L)
+    say(f"{change.describe()}: L before {_fmt(out['before'])}; after the change "
+        f"{_fmt(out['after_change'])}")
+
+    def show(tag):
+        if not show_iterations or log is None:
+            return None
+        return lambda r: say(f"  {tag} iteration {r.iteration + 1}: best {r.best_cost:+.5f}, mean "
+                             f"{r.mean_cost:+.5f}, {r.episodes} episodes, {r.elapsed:.0f} s")
+
+    mb = adapt_model_based(policy, RealArm(policy, true), L, np.random.default_rng(seed),
+                           iterations=iterations, identify_episodes=identify_episodes,
+                           budget=budget, progress=show("model-based (virtual)"), cem=cem,
+                           search_targets=search_set)
+    out["model_based"] = result_dict(mb)
+    out["after_adaptation"] = evaluate_theta_on(policy, true, mb.theta, L)
+    ident = mb.identification
+    if ident is not None:
+        say(f"identified: {ident.change.describe()} (true: {change.describe()}); "
+            f"max error {np.abs(ident.theta - change.vector()).max():.2e}")
+    say(f"model-based: {'accepted' if mb.accepted else 'nothing accepted: ' + mb.reason}; "
+        f"{mb.real_episodes} real, {mb.virtual_episodes} virtual episodes, {mb.wall_s:.0f} s; "
+        f"L {_fmt(out['after_adaptation'])}")
+    if model_free_iterations:
+        best_mb = min([r.mean_cost for r in mb.search] + [r.best_cost for r in mb.search] or [np.inf])
+        target = min(best_mb, min((c["model_cost"] for c in mb.confirmations), default=np.inf))
+        mf = adapt_model_free(policy, RealArm(policy, true), search_set, np.random.default_rng(seed),
+                              iterations=model_free_iterations, stop_cost=target,
+                              progress=show("model-free (real)"), cem=cem)
+        out["model_free"] = result_dict(mf)
+        out["model_free"]["stop_cost"] = float(target)
+        out["model_free"]["matched_model_based"] = not mf.reason
+        out["after_model_free"] = evaluate_theta_on(policy, true, mf.theta, L)
+        say(f"model-free: {mf.real_episodes} real episodes, {mf.wall_s:.0f} s "
+            f"({'matched the model-based cost' if not mf.reason else mf.reason}); "
+            f"L {_fmt(out['after_model_free'])}")
+    if nops:
+        from reach_cli.evaluation import evaluate_nops
+        ref = evaluate_nops(true, L, jobs=nops_jobs, show=False)
+        out["nops_changed"] = {k: ref[k] for k in ("success", "J_mean", "J_std", "duration_mean")}
+        out["nops_changed"]["J"] = [e["J"] for e in ref["episodes"]]
+        ratio = out["after_adaptation"]["J_mean"] / out["nops_changed"]["J_mean"]
+        out["adapted_over_nops"] = ratio
+        say(f"NOPS on the changed arm: {_fmt(out['nops_changed'])}; adapted policy's J = "
+            f"{ratio:.3f} of NOPS's")
+    out["wall_s"] = time.perf_counter() - t_start
+    return out, mb
 
 
 # ---------------------------------------------------------------------------------------------------

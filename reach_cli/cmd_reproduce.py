@@ -15,7 +15,10 @@ Stages (each shows progress), re-planning nothing that is shipped:
     GCEPS with that target alone; the target and L before/after; relative maps.
  7. Experiment 3: adaptation over the workspace: GCEPS over T vs LCEPS sweeping T vs active LCEPS, from
     the DAgger policy and from pi_theta0, at equal episode budgets; J over T and L against tuning time.
- 8. The timing table and the report.
+ 8. Adaptation to a changed arm (issue 20): the shipped default policy on L before a change of the arm,
+    after it and after model-based adaptation (identified from real episodes, searched on the identified
+    model, confirmed by real episodes), against the model-free baseline and NOPS on the changed arm.
+ 9. The timing table and the report.
 
 Every budget is counted in iterations (never wall time), so a rerun with the same seed gives the same
 numbers; the wall times are measured and reported beside them.
@@ -62,6 +65,20 @@ PROFILES = {
               "protected_sigma2_init": 0.1,
               "workspace_population": 2000, "workspace_iterations": 1_000_000, "workspace_error_gain": 6.0,
               "workspace_ceps_iterations": 1000, "default_ceps_iterations": 1000},
+}
+#: Stage 8, adaptation to a changed arm (reach_cli.adaptation.adapt_to_change): the changes; model-based
+#: CEM iterations and candidates, its search targets spread over L (0: all 50), the model-free
+#: baseline's iterations at most, and whether NOPS plans on the changed arm.  quick: one change at the
+#: live tuner's search (10 L targets: L's J within 6 % of NOPS's in about 15 s); paper: the four changes
+#: of docs/adaptation.md at the adapt command's full budget.
+CHANGED_ARM = {
+    "quick": {"changes": ("payload=1",), "iterations": 15, "samples": 50, "search_targets": 10,
+              "model_free_iterations": 5, "nops": True},
+    "smoke": {"changes": ("payload=1",), "iterations": 1, "samples": 4, "search_targets": 3,
+              "model_free_iterations": 1, "nops": False},
+    "paper": {"changes": ("payload=0.5", "payload=1", "shoulder_flexor=0.5", "damping=2"),
+              "iterations": 15, "samples": 50, "search_targets": 0, "model_free_iterations": 15,
+              "nops": True},
 }
 #: experiment 2's searches: (label, method, LCEPS weighting)
 EXP2_METHODS = (("lceps", "lceps", "binary"), ("lceps-protected", "lceps", "protected"),
@@ -206,7 +223,7 @@ def run(args) -> int:
     res: dict = {"profile": args.profile, "seed": args.seed, "params": p.to_dict(), "settings": prof,
                  "versions": _versions()}
     timing: dict = {}
-    n = 8
+    n = 9
     t_start = time.perf_counter()
 
     _stage(1, n, "NOPS on L and T from the shipped demonstrations (bags/demos_L, bags/demos_T)")
@@ -276,10 +293,15 @@ def run(args) -> int:
                                                                default=default)
     res["learning_curve"] = _learning_curve(root, out)
 
+    arm = CHANGED_ARM[args.profile]
+    _stage(8, n, f"adaptation to a changed arm: {', '.join(arm['changes'])} (model-based against "
+                 f"model-free, NOPS on the changed arm)")
+    res["changed_arm"], timing["changed_arm_s"] = _changed_arm(default, pid, arm, args.seed, out)
+
     timing["ratio_nops_to_policy"] = timing["nops_per_trajectory_s"] / timing["policy_per_trajectory_s"]
     timing["total_s"] = time.perf_counter() - t_start
     res["timing"] = timing
-    _stage(8, n, f"report: {out / 'report.md'}")
+    _stage(9, n, f"report: {out / 'report.md'}")
     write_json(out / "results.json", res)
     (out / "report.md").write_text(_report(res), encoding="utf-8")
     print(f"wrote {out / 'report.md'}, {out / 'results.json'} and the figures "
@@ -599,6 +621,26 @@ def _experiment3(p, pid, pi0, L, T, nops, prof, seed, out, default=None):
     return exp3, t_tune
 
 
+def _changed_arm(default, pid, arm: dict, seed: int, out: Path) -> tuple[dict, float]:
+    """Stage 8: each change of arm["changes"] adapted to from the shipped default policy (the DAgger
+    policy if it is not shipped), as `adaptive-reach adapt` does; (results, wall time)."""
+    from arm_sim.perturbation import parse_change
+    from reach_cli import adaptation as ad
+    policy, name = (default, "default") if default is not None else (pid, "dagger")
+    t0 = time.perf_counter()
+    rows = []
+    for spec in arm["changes"]:
+        row, _ = ad.adapt_to_change(policy, parse_change(spec), seed=seed, iterations=arm["iterations"],
+                                    model_free_iterations=arm["model_free_iterations"],
+                                    samples=arm["samples"], search_targets=arm["search_targets"],
+                                    nops=arm["nops"], log=lambda text: print(f"  {text}", flush=True),
+                                    show_iterations=False)
+        rows.append({"spec": spec, **row})
+    ad.plot_adaptation(rows, out / "changed_arm.png")
+    return {"policy": name, "settings": dict(arm, changes=list(arm["changes"])), "rows": rows}, \
+        time.perf_counter() - t0
+
+
 def _learning_curve(root: Path, out: Path) -> Optional[dict]:
     """The learning curve measured by benchmarks/learning_curve.py (docs/results/learning_curve.json,
     shipped; training it takes longer than this report), with its plot copied into the run's folder."""
@@ -620,6 +662,7 @@ def _fmt(d):
 
 def _report(r: dict) -> str:
     from ceps_tuner.protected import PROTECTED_RATIO
+    from reach_cli.adaptation import report_section as ad_report_section
     e1, e2, e3, t = r["experiment1"], r["experiment2"], r["experiment3"], r["timing"]
     s = r["settings"]
     lines = [f"# adaptive_reach reproduction ({r['profile']} profile, seed {r['seed']})", "",
@@ -744,6 +787,20 @@ def _report(r: dict) -> str:
                 f"{100 * st[k]['success_T']:.1f} %, {st[k]['J_over_nops_T']:.3f}, {100 * st[k]['success_R']:.1f} %"
                 for k in learners) + " |")
         lines += ["", "![learning curve](learning_curve.png)", ""]
+    ca = r.get("changed_arm")
+    if ca:
+        cs = ca["settings"]
+        section = ad_report_section(ca["rows"]).rstrip("\n").split("\n")
+        lines += section[:4] + [
+            f"From the {'shipped default' if ca['policy'] == 'default' else 'DAgger'} policy, on L. "
+            f"Model-based: 10 real episodes identify the arm, {cs['iterations']} CEM iterations of "
+            f"{cs['samples']} candidates on the identified model over "
+            f"{cs['search_targets'] or 50} L targets, 10 real episodes confirm. Model-free: the same "
+            f"search scored on real episodes, at most {cs['model_free_iterations']} iterations, stopping "
+            "once it matches the model-based search cost. "
+            + ("NOPS is planned with the changed arm's true parameters. " if cs["nops"] else
+               "NOPS is not run in this profile. ") + "Cells: L success, mean J.", ""] + section[4:] + [
+            "", "![changed arm](changed_arm.png)", ""]
     lines += ["## Timing", "", "| what | figure |", "|---|---|",
               f"| NOPS per closed-loop trajectory (L) | {t['nops_per_trajectory_s']:.2f} s |"]
     if "nops_per_trajectory_T_s" in t:
@@ -753,6 +810,8 @@ def _report(r: dict) -> str:
               f"| XCSF training, plain / all DAgger rounds / all workspace rounds | {t['train_plain_s']:.1f} s / "
               f"{t['train_dagger_s']:.1f} s / {t.get('train_workspace_s', 0.0):.1f} s |",
               f"| tuning, experiment 2 / experiment 3 | {t['tuning_exp2_s']:.0f} s / {t['tuning_exp3_s']:.0f} s |",
+              *([f"| adaptation to a changed arm (stage 8) | {t['changed_arm_s']:.0f} s |"]
+                if "changed_arm_s" in t else []),
               f"| whole run | {t['total_s']:.0f} s |", "",
               f"Versions: {r['versions']}.", ""]
     return "\n".join(lines)

@@ -241,10 +241,7 @@ def check_observations(streak: Sequence[Observation], settings: DriftSettings) -
 
 def search_targets(base: ArmParams, n: int) -> np.ndarray:
     """n targets spread over L (every len(L)/n-th, L itself if n >= len(L))."""
-    L = make_target_sets(base)["L"]
-    if n >= len(L):
-        return L
-    return L[np.linspace(0, len(L) - 1, int(n)).round().astype(int)]
+    return ad.spread_targets(make_target_sets(base)["L"], int(n))
 
 
 def relative_change(believed: PlantChange, new: PlantChange) -> PlantChange:

@@ -192,6 +192,16 @@ def test_reproduce_writes_the_report_results_and_figures(tmp_path):
     assert "Experiment 1" in report and "Table II" in report and "Fig. 7" in report and "round by round" in report
     assert "The workspace policy" in report
     assert "Tuning cost per episode" in report and "default" in report
+    # adaptation to a changed arm (issue 20): one change at a tiny budget, its figures and section
+    ca = d["changed_arm"]
+    assert ca["policy"] == "default" and [row["spec"] for row in ca["rows"]] == ["payload=1"]
+    row = ca["rows"][0]
+    assert {"before", "after_change", "after_adaptation", "model_based", "model_free"} <= set(row)
+    assert row["after_change"]["J_mean"] > row["before"]["J_mean"]        # the payload costs
+    assert 10 <= row["model_based"]["real_episodes"] <= 50 and row["model_free"]["real_episodes"] > 0
+    assert row["model_based"]["identification"]["change"]["payload_kg"] == pytest.approx(1.0, rel=0.05)
+    assert "## Adaptation to a changed arm" in report and "payload 1 kg" in report
+    assert (out / "changed_arm.png").read_bytes()[:4] == b"\x89PNG" and d["timing"]["changed_arm_s"] > 0
     if (ROOT / "docs" / "results" / "learning_curve.json").exists():     # shipped: its section and plot
         assert "## Learning curve" in report and (out / "learning_curve.png").exists()
         assert d["learning_curve"]["stages"][0]["kind"] == "cloning"
