@@ -52,7 +52,7 @@ PROFILES = {
               "grid": 17, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
               "protected_sigma2_init": 0.1,
               "workspace_population": 2000, "workspace_iterations": 400_000, "workspace_error_gain": 6.0,
-              "default_ceps_iterations": 50},
+              "default_ceps_iterations": 20},
     # the test suite's: every stage and figure, small budgets (its numbers mean little)
     "smoke": {"iterations": 200_000, "exp2_iterations": 3, "exp3_gceps_iterations": 1, "samples": 20,
               "grid": 9, "goal_weight": 0.2, "sigma2_init": 0.001, "elite_fraction": 0.2, "sigma2_noise": 1e-6,
