@@ -115,7 +115,7 @@ def run(args) -> int:
     rng = np.random.default_rng(args.seed)
     if args.workspace_dagger > 0:
         from arm_sim.parallel import default_jobs
-        from xcsf_policy.dagger import run_workspace_dagger
+        from reach_cli.dagger import run_workspace_dagger
 
         def report_ws(r, policy):
             print(f"  round {r['round']}: success on V {100 * r['success_V']:.0f} %, mean J {r['J_mean_V']:+.5f}, "
@@ -133,7 +133,7 @@ def run(args) -> int:
         print(f"  kept round {policy.provenance['workspace_dagger_best_round']} (best success on V, then mean J)")
     elif args.dagger > 0:
         from arm_sim.parallel import default_jobs
-        from xcsf_policy.dagger import run_dagger
+        from reach_cli.dagger import run_dagger
         def report(r, policy):
             print(f"  round {r['round']}: success on L {100 * r['success_L']:.0f} %, mean J {r['J_mean_L']:+.5f}, "
                   f"{r['samples']} samples, {r['planner_calls']} planner calls in {r['relabel_time_s']:.1f} s",

@@ -6,7 +6,7 @@ import pytest
 
 from arm_sim import ArmParams, bags, make_target_sets, rollout
 from arm_sim.parallel import SerialExecutor
-from xcsf_policy.dagger import dagger_round, select_states
+from reach_cli.dagger import dagger_round, select_states
 from xcsf_policy.policy import samples_from_episodes, train_policy
 from xcsf_policy.xcsf import XCSFParams
 
@@ -85,7 +85,7 @@ def test_success_does_not_fall_after_a_round(small_case):
 
 
 def test_run_dagger_reports_every_round_and_keeps_the_best(small_case, tmp_path):
-    from xcsf_policy.dagger import run_dagger
+    from reach_cli.dagger import run_dagger
     targets, demos, _ = small_case
     out = run_dagger(P, demos, rounds=1, iterations=5000, iterations_per_round=5000, seed=1, jobs=1,
                      relabel_out=str(tmp_path / "relabel"), max_states=4, show=False)
@@ -100,7 +100,7 @@ def test_workspace_dagger_labels_fresh_uniform_targets_and_retrains_from_scratch
     """run_workspace_dagger: round r labels states on fresh uniform targets (never T), writes them as
     bags, retrains the recipe from scratch on the aggregate (the same policy as train_policy on
     those episodes and seed), and keeps the round best on V."""
-    from xcsf_policy.dagger import run_workspace_dagger, validation_targets
+    from reach_cli.dagger import run_workspace_dagger, validation_targets
     _, demos, _ = small_case
     small = dict(iterations=2000, condense=500, members=2, xcsf_params=XCSFParams(max_population=60))
     seen = {}
