@@ -1,9 +1,9 @@
 """The cores (arm_sim's plant, task, simulator and episode I/O; xcsf_policy; ceps_tuner;
 nops_planner) import in a Python without ROS 2: every module but the ROS layer, in a child process
-where a meta-path finder refuses rclpy and the ROS message packages.  So do the orchestration above
-them (reach_cli.dagger) and the parts of the ROS layer that load rclpy only when used (reach_ros,
-its compose and ros_client, and their old names): bringup names the nodes and says what is missing
-without ROS."""
+where a meta-path finder refuses rclpy and the ROS message packages.  So do the orchestration
+above them (reach_cli's dagger, evaluation, adaptation, drift) and the parts of the ROS layer that
+load rclpy only when used (reach_ros, its compose and ros_client, and their old names): bringup
+names the nodes and says what is missing without ROS."""
 
 import json
 
@@ -14,8 +14,10 @@ from helpers import ROOT, ROS_MODULES, run_without_ros
 ROS_LAYER = {"arm_sim.node", "arm_sim.convert", "arm_sim.reach_server", "arm_sim.compose",
              "xcsf_policy.node", "ceps_tuner.node", "nops_planner.node"}
 CORE_PACKAGES = ("arm_sim", "xcsf_policy", "ceps_tuner", "nops_planner")
-#: Above the cores, and importable without ROS all the same.
-NO_ROS_ABOVE_CORES = ("reach_cli.dagger", "reach_ros", "reach_ros.compose", "reach_ros.ros_client",
+#: Above the cores, and importable without ROS all the same: the orchestration across cores, and
+#: the parts of the ROS layer that import rclpy only when they run.
+NO_ROS_ABOVE_CORES = ("reach_cli.dagger", "reach_cli.evaluation", "reach_cli.adaptation",
+                      "reach_cli.drift", "reach_ros", "reach_ros.compose", "reach_ros.ros_client",
                       "arm_sim.compose", "reach_cli.ros_client")
 
 
