@@ -19,7 +19,7 @@ Lockstep (each command advances one control period): steps/s over the whole wind
 and inside episodes, the controller's answer and the simulator's (command stamp -> next state stamp:
 its receive + step + publish); for NOPS one or a few episodes (it re-plans at every state).
 The baseline of the executor comparison is the EventsExecutor (the nodes' default), in the same run;
-ADAPTIVE_REACH_EXECUTOR=single|events chooses a node's executor (arm_sim.convert.run_node); a run
+ADAPTIVE_REACH_EXECUTOR=single|events chooses a node's executor (reach_ros.convert.run_node); a run
 named SIM:CONTROLLER (e.g. events:single) gives the two nodes different ones.
 Goals (issue 8): 100 Hz with p99 jitter <= 1 ms and no missed deadline over a minute; lockstep
 >= 1,000 steps/s with the policy.  Not pinned (but --pinned): the load is printed.
@@ -27,10 +27,10 @@ Goals (issue 8): 100 Hz with p99 jitter <= 1 ms and no missed deadline over a mi
 --priority fifo|nice raises the nodes' scheduling (root) to show what the code does on a loaded machine.
 --unobserved adds lockstep runs whose probe takes the results only (every state and command then goes
 to one reader, not two); --layouts separate,composed (the default: both) runs each realtime and lockstep
-loop with the two nodes as two processes and as one (arm_sim.compose: DDS hands their messages over
+loop with the two nodes as two processes and as one (reach_ros.compose: DDS hands their messages over
 inside the process; `adaptive-reach bringup --mode lockstep` runs this layout); --pinned adds the separate lockstep loop
 with both nodes on one core; --async-baseline one with rmw_fastrtps' asynchronous publication (its
-default; arm_sim.convert.run_node makes the nodes synchronous).
+default; reach_ros.convert.run_node makes the nodes synchronous).
 Run: python benchmarks/bench_ros_loop.py [--quick] [--duration S] [--duration-500 S] [--lockstep S]
      [--executors events,single,events:single] [--priority normal|nice|fifo] [--no-record]
      [--only rt100,rt500,lockstep,nops] [--no-nops] [--unobserved] [--layouts separate,composed]
@@ -60,7 +60,7 @@ os.environ.update(loopback_env(domain=DOMAIN))     # before rclpy loads: DDS sta
 POLICY = ROOT / "policies" / "pi_dagger.npz"
 TARGET_ROWS = (1, 2, 6, 7)      # L targets pi_dagger reaches at 10 ms and at 2 ms control periods
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-PUBLICATION_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"   # the nodes default it to SYNCHRONOUS (arm_sim.convert)
+PUBLICATION_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"   # the nodes default it to SYNCHRONOUS (reach_ros.convert)
 STALL_S = 5.0                   # a goal with no answer, state or result for this long is given up
 
 
@@ -206,7 +206,7 @@ class Probe:
 
         from adaptive_reach.action import Reach
         from adaptive_reach.msg import ArmState, EpisodeResult, MuscleCommand
-        from arm_sim import convert
+        from reach_ros import convert
 
         self.convert, self.Reach = convert, Reach
         self.node = rclpy.create_node("bench_ros_loop_probe")
@@ -428,7 +428,7 @@ def run_loop(name: str, mode: str, controller: str, executor: str, seconds: floa
              extra_env: dict = None, composed: bool = False, pinned: bool = False) -> Outcome:
     """Start the simulator and a controller node, drive episodes for `seconds` (or `episodes`), stop.
     observe=False: the probe takes only the results (analyse_unobserved); extra_env: for both nodes;
-    composed: both nodes in one process on one executor (arm_sim.compose; its CPU is shown as the
+    composed: both nodes in one process on one executor (reach_ros.compose; its CPU is shown as the
     simulator's, the controller's as 0); pinned: after the warm-up, every thread of the node processes
     on CPU 0, their children (the recorder) and this process on CPU 1 (restored at the end)."""
     import rclpy
@@ -579,7 +579,7 @@ def main():
     ap.add_argument("--layouts", default="separate,composed",
                     help="process layouts of the realtime and lockstep policy loops: separate (two "
                          "processes) and/or composed (the simulator and the policy node in one, "
-                         "arm_sim.compose: what `adaptive-reach bringup` runs in lockstep)")
+                         "reach_ros.compose: what `adaptive-reach bringup` runs in lockstep)")
     ap.add_argument("--composed", action="store_true", help=argparse.SUPPRESS)   # both layouts: the default
     ap.add_argument("--pinned", action="store_true",
                     help="also run the separate lockstep loop with both nodes pinned to CPU 0 (every "

@@ -1,4 +1,5 @@
-"""arm_sim.compose: several nodes in one process (ros2 run adaptive_reach compose ...; bringup, by default)."""
+"""reach_ros.compose (old name arm_sim.compose): several nodes in one process (ros2 run
+adaptive_reach compose ...; bringup, by default)."""
 
 import os
 
