@@ -36,9 +36,9 @@ from std_msgs.msg import UInt32
 
 from adaptive_reach.action import Adapt
 from adaptive_reach.msg import EpisodeResult, PolicyParameters
-from arm_sim import convert
 from arm_sim.reach_server import ReachServer, sleep_async
-from xcsf_policy.node import default_policy_path, latest_saved_policy
+from reach_ros import convert
+from xcsf_policy.files import default_policy_path, latest_saved_policy
 from xcsf_policy.policy import PolicyFileError, XCSFPolicy
 
 from .cem import CEMSettings

@@ -32,8 +32,6 @@ NOT_YET_MOVED = {
     ("nops_planner.node", "arm_sim.reach_server"): "the Reach action server moves to reach_ros",
     ("xcsf_policy.node", "arm_sim.reach_server"): "the Reach action server moves to reach_ros",
     ("ceps_tuner.node", "arm_sim.reach_server"): "the Reach action server moves to reach_ros",
-    ("ceps_tuner.node", "arm_sim.convert"): "import reach_ros.convert",
-    ("ceps_tuner.node", "xcsf_policy.node"): "import xcsf_policy.files",
     ("ceps_tuner.node", "reach_cli.drift"): "the drift monitor is orchestration in reach_cli",
 }
 
