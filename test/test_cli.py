@@ -481,3 +481,16 @@ def test_every_option_is_documented_in_commands_md():
     assert not missing, missing
     for option in ("--replan-every", "--duration", "--bag-dir", "--relabel-out", "--verbose"):
         assert f"`{option}" in doc, option
+
+
+def test_monitor_success_window_counts_the_last_policy_episodes():
+    from reach_cli.cmd_monitor import SuccessWindow
+    w = SuccessWindow(4)
+    assert w.text() == "-"
+    for reached in (True, True, True, True):
+        w.add("policy", reached)
+    w.add("nops", False)                           # the planner's episodes are not the policy's
+    assert w.text() == "100 % of 4"
+    for reached in (False, False, True):           # the arm changed: success falls
+        w.add("policy", reached)
+    assert w.text() == "50 % of 4"
