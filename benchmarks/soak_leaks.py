@@ -9,6 +9,15 @@ Each node process's RSS and open file descriptors (the simulator's recorder chil
 --window episodes after the first 100: the end's ratio to the start's.
 
     python benchmarks/soak_leaks.py --episodes 10000 --max-minutes 15
+
+--recorder-only: no ROS, no nodes; the simulator core (arm_sim.Simulator, its bags written by the
+recorder child process as in the node) runs --steps-step episodes back to back with random commands,
+and the child's RSS and file descriptors are read every --every episodes: the recorder's memory over
+many more episodes than the live system runs in the same time.  --inline writes in this process
+instead (simulator.BagRecorder, the code the child runs) and also prints the entries of bags'
+metadata-scalar cache.  Bags are deleted a few episodes after they are closed (--keep-bags keeps them).
+
+    python benchmarks/soak_leaks.py --recorder-only --episodes 20000
 """
 
 from __future__ import annotations
@@ -22,7 +31,6 @@ import time
 from pathlib import Path
 
 import _common  # noqa: F401
-from _common import ROOT
 from soak_chaos import Bringup, children, rss_kb
 
 
@@ -42,17 +50,99 @@ def snapshot(pids: dict) -> dict:
     return out
 
 
+def recorder_only(args) -> int:
+    """The --recorder-only soak (module docstring); exit code 1 if the RSS from 1,000 episodes (or the
+    first mark) to the end grew by more than 5 % or file descriptors grew."""
+    import shutil
+    import numpy as np
+    from arm_sim import ArmParams, bags, make_target_sets
+    from arm_sim.simulator import Simulator
+
+    work = Path(args.dir or tempfile.mkdtemp(prefix="soak_recorder_"))
+    bag_dir = work / "bags"
+    errors = []
+    params = ArmParams()
+    sim = Simulator(params, bag_dir=bag_dir, background=True, encode_states=True,
+                    recorder_process=not args.inline, on_error=errors.append)
+    targets = make_target_sets(params)["T"]
+    rng = np.random.default_rng(args.seed)
+    if args.inline:
+        pid, who = os.getpid(), "this process (inline BagRecorder)"
+    else:
+        pid, who = sim.recorder._link.proc.pid, "the recorder child"
+    print(f"soak_leaks --recorder-only: {args.episodes} episodes of {args.steps} steps, {who} "
+          f"(pid {pid}), folder {work}", flush=True)
+    rows = []
+    written = []
+    t0 = time.monotonic()
+    try:
+        for k in range(1, args.episodes + 1):
+            sim.reset(targets[k % len(targets)], controller="policy", policy_version=1)
+            for _ in range(args.steps):
+                sim.apply(rng.uniform(0.0, 0.2, 6), "policy", 1)
+                if not sim.running:
+                    break
+            if sim.running:
+                sim.end_episode("timeout")
+            # as in the node, where the EpisodeResult waits for the bag: the next episode starts
+            # once this one's bag is written, closed and synced
+            if not sim.recorder.drain(60.0):
+                errors.append(f"episode {k}: its bag not written in 60 s")
+            written.append(Path(sim.bag_path))
+            if not args.keep_bags:
+                shutil.rmtree(written.pop(0), ignore_errors=True)
+            if k % args.every == 0 or k in (100, args.episodes):
+                row = {"episodes": k, "rss_kb": rss_kb(pid), "fds": fds(pid),
+                       "s": round(time.monotonic() - t0, 1)}
+                if args.inline:
+                    row["yaml scalar cache entries"] = bags._scalar_str.cache_info().currsize
+                rows.append(row)
+                print("  " + ", ".join(f"{a} {b}" for a, b in row.items()), flush=True)
+            if time.monotonic() - t0 > 60 * args.max_minutes:
+                break
+    finally:
+        sim.close()
+    ref = next((r for r in rows if r["episodes"] >= 1000), rows[0])
+    last = rows[-1]
+    growth = 100 * (last["rss_kb"] / ref["rss_kb"] - 1)
+    later = [r for r in rows if r["episodes"] >= last["episodes"] // 2]
+    figures = {"episodes": last["episodes"], "steps per episode": args.steps, "writer": who,
+               "rows": rows, "recording errors": errors[:5],
+               f"rss % {ref['episodes']} -> {last['episodes']}": round(growth, 2),
+               f"rss % {later[0]['episodes']} -> {last['episodes']}":
+                   round(100 * (last["rss_kb"] / later[0]["rss_kb"] - 1), 2),
+               "fds": (ref["fds"], last["fds"]), "folder": str(work)}
+    print(json.dumps(figures, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=1))
+    flat = abs(growth) <= 5.0 and last["fds"] <= ref["fds"]
+    print(f"soak_leaks --recorder-only: {last['episodes']} episodes in {last['s']:.0f} s; RSS "
+          f"{ref['rss_kb']:,} kB at {ref['episodes']} -> {last['rss_kb']:,} kB at {last['episodes']} "
+          f"({growth:+.2f} %), fds {ref['fds']} -> {last['fds']}: {'flat within 5 %' if flat else 'NOT flat'}; "
+          f"{len(errors)} recording errors")
+    return 0 if flat and not errors else 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=10_000)
+    ap.add_argument("--recorder-only", action="store_true",
+                    help="the recorder alone, without ROS (see the module docstring)")
+    ap.add_argument("--inline", action="store_true", help="--recorder-only: write in this process")
+    ap.add_argument("--steps", type=int, default=60, help="--recorder-only: control steps per episode")
+    ap.add_argument("--every", type=int, default=1000, help="--recorder-only: episodes between readings")
+    ap.add_argument("--keep-bags", action="store_true", help="--recorder-only: keep every bag")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-minutes", type=float, default=60.0, help="stop after this long whatever the count")
     ap.add_argument("--window", type=int, default=500, help="episodes per steps/s window")
     ap.add_argument("--marks", type=int, nargs="+", default=[100, 1000])
     ap.add_argument("--dir", default="")
     ap.add_argument("--json", default="")
     args = ap.parse_args()
-    if args.episodes < 2 or args.max_minutes <= 0 or args.window < 1:
-        ap.error("--episodes >= 2, --max-minutes > 0, --window >= 1")
+    if args.episodes < 2 or args.max_minutes <= 0 or args.window < 1 or args.steps < 1 or args.every < 1:
+        ap.error("--episodes >= 2, --max-minutes > 0, --window >= 1, --steps >= 1, --every >= 1")
+    if args.recorder_only:
+        return recorder_only(args)
 
     import rclpy
     from arm_sim import ArmParams, make_target_sets
