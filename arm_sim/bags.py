@@ -64,7 +64,9 @@ def _scalar(v) -> str:
     return _scalar_str(v) if type(v) is str else _scalar_text(v)
 
 
-@lru_cache(maxsize=4096)
+# 64 holds the few dozen strings every bag repeats; each bag's own file name and info JSON, seen
+# once, would otherwise fill a larger cache (4,096 entries: ~5.5 MB in a long-running recorder).
+@lru_cache(maxsize=64)
 def _scalar_str(v: str) -> str:
     """_scalar_text of a string, cached: a bag's metadata.yaml repeats the same names, types and
     QoS values in every bag.  (Strings only: numbers such as 0.0 and -0.0 are equal keys with

@@ -21,7 +21,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._plant_kernels import linear_control_steps
 from .params import ArmParams
 
 
@@ -305,6 +304,9 @@ def control_step(p: ArmParams, state: PlantState, u: np.ndarray) -> PlantState:
     (lo1, lo2), (hi1, hi2) = p.q_min, p.q_max
     tau = u @ p.torque_map
     q, qd = np.empty((state.batch, 2)), np.empty((state.batch, 2))
+    # imported here: importing numba costs ~100 MB and a second, which every process that only
+    # records or converts (the recorder child, the command line) would otherwise pay
+    from ._plant_kernels import linear_control_steps
     linear_control_steps(np.ascontiguousarray(state.q, dtype=float),
                          np.ascontiguousarray(state.qd, dtype=float), np.ascontiguousarray(tau),
                          k1, k2, k3, b11, b12, b21, b22, p.dt, lo1, lo2, hi1, hi2, p.substeps, q, qd)

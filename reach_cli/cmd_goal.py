@@ -42,6 +42,9 @@ def _finish(r) -> int:
     if code != EXIT_REACHED:
         hint = HINTS.get("timeout" if r.outcome == "time_limit" else r.outcome,
                          "the episode did not end normally (see the simulator's log)")
+        if r.episode_id == 0:      # the goal's episode never started (arm_sim.reach_server)
+            hint = ("the episode never started: the controller's log (e.g. bags/live/logs) says why, "
+                    "for instance no reply from the simulator to /arm/reset")
         print(f"goal: not reached ({r.outcome}): {hint}", file=sys.stderr)
     return code
 
