@@ -43,10 +43,11 @@ def test_reach_A_over_ros_equals_the_in_process_planner(system):
     assert r.reached and r.controller == "nops"
     assert r.steps == ref.commands.shape[0]
     assert r.cost == pytest.approx(ref.J, abs=1e-6)
-    # feedback comes at most every 50 ms of wall time; a loaded machine may send the first one late
-    assert feedback and 1 <= feedback[-1].step <= r.steps
-    assert all(0.0 <= fb.distance <= 0.2 for fb in feedback)
-    assert feedback[0].distance >= feedback[-1].distance
+    # feedback comes at most every 50 ms of wall time (its timing is tested on a fake clock in
+    # test_policy_node): a fast lockstep episode may end before the first, a loaded machine may send
+    # it late; what arrives must describe this episode
+    assert all(1 <= fb.step <= r.steps and 0.0 <= fb.distance <= 0.2 for fb in feedback)
+    assert not feedback or feedback[0].distance >= feedback[-1].distance
     ep = bags.read_episodes(r.bag_path)[0]
     np.testing.assert_allclose(ep.u, ref.commands, atol=1e-9)
 
