@@ -117,6 +117,22 @@ def dagger_round(policy: XCSFPolicy, targets: np.ndarray, rng: np.random.Generat
     return episodes, stats
 
 
+def _labelled_round(p: ArmParams, policy, targets, rng, executor, r: int, first_id: int,
+                    max_states: int, show: bool, aggregate: list, outcome: DaggerOutcome,
+                    relabel_out: Optional[str]) -> dict:
+    """Round r of a DAgger loop: dagger_round's labels join the aggregate and the outcome, and go
+    to relabel_out/round_NN as bags when given; returns the round's statistics."""
+    labelled, stats = dagger_round(policy, targets, rng, executor, max_states=max_states,
+                                   first_id=first_id, show=show)
+    aggregate.extend(labelled)
+    outcome.labelled_episodes.extend(labelled)
+    if relabel_out:
+        out = Path(relabel_out) / f"round_{r:02d}"
+        for e in labelled:
+            bags.write_episode(out / bags.episode_dirname("relabel", e.episode_id, e.target), p, e)
+    return stats
+
+
 def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", iterations: Optional[int] = None,
                seed: int = 0, jobs: int = 1, scheduler: Optional[str] = None,
                relabel_out: Optional[str] = None, targets: Optional[np.ndarray] = None,
@@ -140,14 +156,8 @@ def run_dagger(p: ArmParams, demos, rounds: int, profile: str = "default", itera
         for r in range(rounds + 1):
             stats = {"planner_calls": 0, "relabel_time_s": 0.0}
             if r > 0:
-                labelled, stats = dagger_round(policy, targets, rng, executor, max_states=max_states,
-                                               first_id=1000 * r + 1, show=show)
-                aggregate.extend(labelled)
-                outcome.labelled_episodes.extend(labelled)
-                if relabel_out:
-                    out = Path(relabel_out) / f"round_{r:02d}"
-                    for e in labelled:
-                        bags.write_episode(out / bags.episode_dirname("relabel", e.episode_id, e.target), p, e)
+                stats = _labelled_round(p, policy, targets, rng, executor, r, 1000 * r + 1, max_states,
+                                        show, aggregate, outcome, relabel_out)
                 X, Y = samples_from_episodes(p, policy.settings, aggregate)
                 t1 = time.perf_counter()
                 policy.model.fit(X, Y, per_round, rng=rng)
@@ -207,14 +217,8 @@ def run_workspace_dagger(p: ArmParams, episodes, rounds: int, targets_per_round:
             stats = {"planner_calls": 0, "relabel_time_s": 0.0}
             if r > 0:
                 targets = random_workspace_targets(p, targets_per_round, rng)
-                labelled, stats = dagger_round(policy, targets, rng, executor, max_states=max_states,
-                                               first_id=10_000 * r + 1, show=show)
-                aggregate.extend(labelled)
-                outcome.labelled_episodes.extend(labelled)
-                if relabel_out:
-                    out = Path(relabel_out) / f"round_{r:02d}"
-                    for e in labelled:
-                        bags.write_episode(out / bags.episode_dirname("relabel", e.episode_id, e.target), p, e)
+                stats = _labelled_round(p, policy, targets, rng, executor, r, 10_000 * r + 1, max_states,
+                                        show, aggregate, outcome, relabel_out)
             t0 = time.perf_counter()
             if r == 0 and initial is not None:
                 policy = initial
