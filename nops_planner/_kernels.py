@@ -24,6 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
+from arm_sim._plant_kernels import linear_substeps
+
 NX = 4
 NU = 6
 ND = NX + NU
@@ -63,26 +65,8 @@ def step(pp, G, substeps, x, u, out):
         uj = min(max(u[j], 0.0), 1.0)
         t1 += uj * G[j, 0]
         t2 += uj * G[j, 1]
-    q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
-    for _ in range(substeps):
-        c2 = math.cos(q2)
-        s2 = math.sin(q2)
-        ks = k2 * s2
-        r1 = t1 + ks * w2 * (2.0 * w1 + w2) - b11 * w1 - b12 * w2
-        r2 = t2 - ks * w1 * w1 - b21 * w1 - b22 * w2
-        m11 = k1 + 2.0 * k2 * c2
-        m12 = k3 + k2 * c2
-        inv_det = dt / (m11 * k3 - m12 * m12)
-        w1 = w1 + (k3 * r1 - m12 * r2) * inv_det
-        w2 = w2 + (m11 * r2 - m12 * r1) * inv_det
-        q1 = q1 + dt * w1
-        q2 = q2 + dt * w2
-        if q1 < lo1 or q1 > hi1:
-            q1 = min(max(q1, lo1), hi1)
-            w1 = 0.0
-        if q2 < lo2 or q2 > hi2:
-            q2 = min(max(q2, lo2), hi2)
-            w2 = 0.0
+    q1, q2, w1, w2 = linear_substeps(x[0], x[1], x[2], x[3], t1, t2, k1, k2, k3, b11, b12, b21, b22,
+                                     dt, lo1, lo2, hi1, hi2, substeps)
     out[0] = q1
     out[1] = q2
     out[2] = w1
