@@ -93,7 +93,7 @@ def main() -> int:
                 t_version = time.monotonic() - t0
                 row["first"] = row["first"] if row["first"] is not None else t_version
                 # the policy node applies the version, then the goal is tried with it
-                client.wait(lambda: False, 1.0)
+                time.sleep(1.0)
                 ok, after = client.reach(goal, controller="policy")
                 if ok and after.result.reached and after.result.policy_version >= msg.policy_version:
                     row["reach"] = t_version
