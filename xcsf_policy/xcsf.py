@@ -611,16 +611,12 @@ class XCSF:
         one float32 matrix-vector product with the cached coefficients and the same exact
         selection as a batch row, so the result is predict's."""
         out = np.zeros((1, self.n_out))
-        na = self.n_active
-        if na:
-            coef = self._f32_coefficients()
-            if coef is None:
-                _k.predict_kernel(x.reshape(1, -1), _NO_GEMM, False, self._cond, self._W,
-                                  self._fitness, na, self._thr, out, self._dims)
-            else:
-                _k.predict_gemv_kernel(x.reshape(1, -1), coef, self._centre, self._affine,
-                                       self._qband, self._W, self._fitness, na, self._thr, out,
-                                       self._dims)
+        args = self._gemv_args()
+        if args is not None:
+            _k.predict_gemv_kernel(x.reshape(1, -1), *args, out, self._dims)
+        elif self.n_active:
+            _k.predict_kernel(x.reshape(1, -1), _NO_GEMM, False, self._cond, self._W,
+                              self._fitness, self.n_active, self._thr, out, self._dims)
         return out[0]
 
     def _gemv_args(self):
