@@ -433,36 +433,31 @@ def f32_gemv(x, coef, phi, g, dims):
             g[i] += pk * coef[k, i]
 
 
-@njit(cache=True, inline='always')
-def _gemv_rows(X, coef, centre, affine, qband, W, fitness, na, thr, out, idx, g, dims):
+@njit(cache=True, nogil=True)
+def predict_gemv_kernel(X, coef, centre, affine, qband, W, fitness, na, thr, out, dims):
+    """predict_kernel for a few rows: each matched from its own float32 GEMV (f32_gemv)."""
     n = X.shape[1]
+    idx = np.empty(max(na, 1), np.int64)
     dx = np.empty(n)
     z = np.empty(n + 1)
     phi = np.empty(coef.shape[0], np.float32)
-    gv = g[:na]
+    g = np.empty(na, np.float32)
     Wf = W.reshape((1, W.size))
     for b in range(X.shape[0]):
-        f32_gemv(X[b], coef, phi, gv, dims)
-        cnt = select_matching_gemm(X[b], gv, centre, affine, qband, na, thr, idx, dx, dims)
+        f32_gemv(X[b], coef, phi, g, dims)
+        cnt = select_matching_gemm(X[b], g, centre, affine, qband, na, thr, idx, dx, dims)
         _weighted_prediction(X[b], idx, cnt, centre, Wf, 0, fitness, out[b], z, dims)
 
 
 @njit(cache=True, nogil=True)
-def predict_gemv_kernel(X, coef, centre, affine, qband, W, fitness, na, thr, out, dims):
-    """predict_kernel for a few rows: each matched from its own float32 GEMV (f32_gemv)."""
-    _gemv_rows(X, coef, centre, affine, qband, W, fitness, na, thr, out,
-               np.empty(max(na, 1), np.int64), np.empty(max(na, 1), np.float32), dims)
-
-
-@njit(cache=True, nogil=True)
 def policy_command_kernel(s, scal, relative, coef, centre, affine, qband, W, fitness, na, thr,
-                          out, idx, g, dims):
+                          out, dims):
     """One policy command into out (6,) from the state s = (q1, q2, w1, w2, tx, ty).
 
     The inputs are xcsf_policy.policy.Features.single's, in its order and scalar arithmetic
     (scal = (l1, l2, cx, cy, hx, hy, error_gain, velocity_bound)); the prediction is
-    predict_gemv_kernel's, clipped to [0, 1], with the caller's scratch idx (>= na int64) and
-    g (>= na float32). Returns False (out untouched) if an input is not finite.
+    predict_gemv_kernel's, clipped to [0, 1]. Returns False (out untouched) if an input is not
+    finite.
     """
     l1, l2, cx, cy, hx, hy, gain, vb = (scal[0], scal[1], scal[2], scal[3], scal[4], scal[5],
                                         scal[6], scal[7])
@@ -482,8 +477,8 @@ def policy_command_kernel(s, scal, relative, coef, centre, affine, qband, W, fit
         if not math.isfinite(x[j]):
             return False
     res = np.zeros((1, out.shape[0]))
-    _gemv_rows(x.reshape((1, 6)), coef, centre, affine, qband, W, fitness, na, thr, res, idx, g,
-               dims)
+    predict_gemv_kernel(x.reshape((1, 6)), coef, centre, affine, qband, W, fitness, na, thr,
+                        res, dims)
     for k in range(out.shape[0]):
         out[k] = min(max(res[0, k], 0.0), 1.0)
     return True

@@ -22,7 +22,6 @@ import json
 import math
 import os
 import tempfile
-import threading
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -210,7 +209,6 @@ class XCSFPolicy:
         self.features = Features(params, self.settings)
         cx, cy, hx, hy, gain, vb = self.features._scalars
         self._command_scalars = np.array([params.l1, params.l2, cx, cy, hx, hy, gain, vb])
-        self._scratch = threading.local()
         self.version = int(version)
         self.provenance = dict(provenance or {})
 
@@ -231,9 +229,8 @@ class XCSFPolicy:
         args = self.model._gemv_args()
         if args is not None:       # features, prediction and clipping in one compiled call
             u = np.empty(6)
-            idx, g = self._command_scratch(args[6])
             if not _k.policy_command_kernel(s, self._command_scalars, self.settings.relative,
-                                            *args, u, idx, g, self.model._dims):
+                                            *args, u, self.model._dims):
                 raise ValueError("X must be finite")   # XCSF.predict's own check
             return u
         q1, q2, w1, w2, tx, ty = s.tolist()
@@ -242,15 +239,6 @@ class XCSFPolicy:
             raise ValueError("X must be finite")       # XCSF.predict's own check
         u = self.model.predict_one(np.array(x))
         return np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)     # np.clip's result, cheaper
-
-    def _command_scratch(self, na: int) -> tuple:
-        """Per-thread scratch of command's kernel (index and distance buffers of the population's
-        size), kept between calls: allocating them each step costs more than the rest of the call."""
-        local = self._scratch
-        buf = getattr(local, "buffers", None)
-        if buf is None or buf[0].shape[0] < na:
-            buf = local.buffers = (np.empty(max(na, 1), np.int64), np.empty(max(na, 1), np.float32))
-        return buf
 
     def with_samples(self, thetas: np.ndarray, sample_of_episode: np.ndarray) -> Callable:
         """A rollout policy where episode b uses theta = thetas[sample_of_episode[b]] (CEPS batches).
